@@ -1,0 +1,1 @@
+"""esd_ros: CBF safety-critical control for robotic ESD."""

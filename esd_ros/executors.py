@@ -1,0 +1,49 @@
+"""
+Executor choice for spinning esd_ros nodes.
+
+The EventsExecutor was ~5x faster per hop on these wheels, but only when driven through
+``spin_once``: its ``spin()`` dispatched nothing and ignored Ctrl-C here. Every esd_ros loop is a
+``spin_once`` loop, so either executor works; the events one is the default.
+"""
+
+from __future__ import annotations
+
+import enum
+
+from rclpy.context import Context
+from rclpy.executors import Executor, SingleThreadedExecutor
+
+
+class ExecutorKind(enum.Enum):
+    EVENTS = 'events'
+    SINGLE_THREADED = 'single'
+
+    @classmethod
+    def parse(cls, text: str) -> ExecutorKind:
+        """
+        Parse an executor name.
+
+        :param text: 'events' or 'single'.
+        :return: the kind.
+        :raises ValueError: naming the accepted values.
+        """
+        try:
+            return cls(text)
+        except ValueError as err:
+            accepted = ', '.join(kind.value for kind in cls)
+            raise ValueError(f'executor must be one of {accepted}, got {text!r}') from err
+
+
+def make_executor(kind: ExecutorKind, *, context: Context | None = None) -> Executor:
+    """
+    Create an executor.
+
+    :param kind: which executor.
+    :param context: the rclpy context (default: the global one).
+    :return: a new executor.
+    """
+    if kind is ExecutorKind.EVENTS:
+        from rclpy.experimental import EventsExecutor
+
+        return EventsExecutor(context=context)
+    return SingleThreadedExecutor(context=context)

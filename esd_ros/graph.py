@@ -1,0 +1,259 @@
+"""
+The whole node graph in one process on one executor (what `esd sim` and the tests run).
+
+All five nodes share an explicit rclpy context. In lockstep the plant starts only when every
+subscription of the contract has matched, so the recorder sees tick 0; the run ends when the
+command of the final tick has reached the plant, then the recorder is drained and closed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+import time
+from typing import Any
+
+import rclpy
+from rclpy.context import Context
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+
+from esd_ros.executors import ExecutorKind, make_executor
+from esd_ros.nodes.common import RunMode
+from esd_ros.nodes.endoscope_plant import EndoscopePlantNode
+from esd_ros.nodes.planner import PlannerNode
+from esd_ros.nodes.recorder import RecorderNode
+from esd_ros.nodes.safety_filter import SafetyFilterNode
+from esd_ros.nodes.velocity_controller import VelocityControllerNode
+from esd_ros.topics import (
+    CLOCK,
+    DIAGNOSTICS,
+    LATCHED_TOPICS,
+    PER_TICK_TOPICS,
+    TOPICS,
+)
+
+SPIN_TIMEOUT_S = 0.05
+DEFAULT_CONNECT_TIMEOUT_S = 15.0
+DEFAULT_STALL_TIMEOUT_S = 10.0
+# Drain: the recorder is idle once this many consecutive spins brought nothing new.
+_IDLE_SPINS = 3
+
+
+class GraphError(RuntimeError):
+    """The in-process graph could not connect, or stopped making progress."""
+
+
+@dataclass(frozen=True)
+class GraphOptions:
+    scenario: str                      # path or bundled name, as the nodes' `scenario` parameter
+    bag: Path
+    mode: RunMode = RunMode.LOCKSTEP
+    executor: ExecutorKind = ExecutorKind.EVENTS
+    rate_hz: float = 1000.0
+    duration: float | None = None      # s; None: the scenario's run duration
+    alpha: float | None = None         # 1/s; None: the scenario's
+    node_parameters: dict[str, dict[str, Any]] = field(default_factory=dict)
+    log_level: str = 'warn'            # rcutils severity for the nodes' loggers
+    connect_timeout_s: float = DEFAULT_CONNECT_TIMEOUT_S
+    stall_timeout_s: float = DEFAULT_STALL_TIMEOUT_S
+
+
+@dataclass(frozen=True)
+class GraphRunResult:
+    bag: Path
+    ticks: int                  # plant steps taken
+    sim_seconds: float
+    wall_seconds: float         # from the plant's start to the last tick
+    message_counts: dict[str, int]
+    interrupted: bool
+
+    @property
+    def speed_factor(self) -> float:
+        """:return: simulated seconds per wall-clock second."""
+        return self.sim_seconds / self.wall_seconds if self.wall_seconds > 0 else float('inf')
+
+
+def _overrides(values: dict[str, Any]) -> list[Parameter]:
+    return [Parameter(name, value=value) for name, value in values.items()]
+
+
+class InProcessGraph:
+    """planner, safety_filter, velocity_controller, endoscope_plant and recorder in one process."""
+
+    def __init__(self, options: GraphOptions) -> None:
+        """
+        Create the context, the nodes and the executor (nothing moves until :meth:`run`).
+
+        :param options: what to run.
+        """
+        self.options = options
+        self.context = Context()
+        rclpy.init(
+            args=['--ros-args', '--log-level', options.log_level], context=self.context
+        )
+        self.nodes: list[Node] = []
+        self.executor = None
+        try:
+            self._create_nodes()
+        except BaseException:
+            self.close()
+            raise
+
+    def _create_nodes(self) -> None:
+        options = self.options
+        lockstep = options.mode is RunMode.LOCKSTEP
+        sim_time = {'use_sim_time': lockstep}
+        scenario = {'scenario': options.scenario}
+        alpha = {} if options.alpha is None else {'alpha': float(options.alpha)}
+        duration = {} if options.duration is None else {'duration': float(options.duration)}
+        extra = options.node_parameters
+
+        def build(factory: type[Node], parameters: dict[str, Any], name: str) -> Node:
+            parameters = {**parameters, **extra.get(name, {})}
+            node = factory(context=self.context, parameter_overrides=_overrides(parameters))
+            self.nodes.append(node)
+            return node
+
+        # The recorder first, so it is there before anything is published.
+        self.recorder = build(RecorderNode, {**sim_time, 'bag': str(options.bag)}, 'recorder')
+        self.plant = build(
+            EndoscopePlantNode,
+            {**scenario, **duration, 'mode': options.mode.value, 'rate_hz': options.rate_hz,
+             'autostart': False},
+            'endoscope_plant',
+        )
+        self.controller = build(VelocityControllerNode, sim_time, 'velocity_controller')
+        self.safety_filter = build(
+            SafetyFilterNode, {**sim_time, **scenario, **alpha}, 'safety_filter'
+        )
+        self.planner = build(
+            PlannerNode, {**sim_time, **scenario, **alpha, **duration}, 'planner'
+        )
+        self.executor = make_executor(options.executor, context=self.context)
+        for node in self.nodes:
+            self.executor.add_node(node)
+
+    def _expected_subscriptions(self) -> dict[str, int]:
+        recorded = set(self.recorder.message_counts)
+        expected = {
+            name: len(spec.subscribers) + (name in recorded) for name, spec in TOPICS.items()
+        }
+        if self.options.mode is RunMode.LOCKSTEP:
+            # every sim-time node's TimeSource subscribes to /clock
+            expected[CLOCK] += sum(
+                1 for node in self.nodes if node is not self.plant
+            )
+        expected[DIAGNOSTICS] = int(DIAGNOSTICS in recorded)
+        return expected
+
+    def connected(self) -> bool:
+        """:return: whether every topic has all the subscriptions the graph expects."""
+        return all(
+            self.plant.count_subscribers(topic) >= count
+            for topic, count in self._expected_subscriptions().items()
+        )
+
+    def wait_until_connected(self) -> None:
+        """
+        Spin until every subscription has matched.
+
+        :raises GraphError: after the connect timeout, naming the topics still missing readers.
+        """
+        deadline = time.monotonic() + self.options.connect_timeout_s
+        while not self.connected():
+            if time.monotonic() > deadline:
+                missing = {
+                    topic: f'{self.plant.count_subscribers(topic)}/{count}'
+                    for topic, count in self._expected_subscriptions().items()
+                    if self.plant.count_subscribers(topic) < count
+                }
+                raise GraphError(f'graph not connected after '
+                                 f'{self.options.connect_timeout_s} s: {missing}')
+            self.executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
+
+    def run(self) -> GraphRunResult:
+        """
+        Run to the end of the scenario (lockstep) and drain the recorder.
+
+        :return: what ran. On Ctrl-C the bag is still closed with all that was received.
+        :raises GraphError: when the graph does not connect or stalls.
+        """
+        if self.options.mode is not RunMode.LOCKSTEP:
+            raise GraphError('the in-process graph runs in lockstep mode')
+        interrupted = False
+        wall_start = time.monotonic()
+        wall_end = wall_start
+        try:
+            self.wait_until_connected()
+            wall_start = time.monotonic()
+            self.plant.start()
+            last_tick, last_progress = -1, time.monotonic()
+            while not self.plant.finished:
+                self.executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
+                tick = self.plant.tick
+                if tick != last_tick:
+                    last_tick, last_progress = tick, time.monotonic()
+                elif time.monotonic() - last_progress > self.options.stall_timeout_s:
+                    raise GraphError(
+                        f'lockstep stalled at tick {tick}: no command for '
+                        f'{self.options.stall_timeout_s} s'
+                    )
+            wall_end = time.monotonic()
+            self._drain()
+        except KeyboardInterrupt:
+            interrupted = True
+            wall_end = time.monotonic()
+        finally:
+            self.recorder.close()
+        return GraphRunResult(
+            bag=self.recorder.bag_path,
+            ticks=self.plant.tick,
+            sim_seconds=self.plant.tick * self.plant.period_ns * 1e-9,
+            wall_seconds=wall_end - wall_start,
+            message_counts=dict(self.recorder.message_counts),
+            interrupted=interrupted,
+        )
+
+    def _drain(self) -> None:
+        """Spin until the recorder holds every message the final tick produced."""
+        per_tick = self.plant.tick + 1
+        expected = {topic: per_tick for topic in PER_TICK_TOPICS}
+        expected.update({topic: 1 for topic in LATCHED_TOPICS})
+        counts = self.recorder.message_counts
+        deadline = time.monotonic() + self.options.stall_timeout_s
+        while any(counts.get(topic, count) < count for topic, count in expected.items()):
+            if time.monotonic() > deadline:
+                raise GraphError(
+                    'recorder missing messages after the run: '
+                    + ', '.join(f'{t} {counts.get(t)}/{n}' for t, n in expected.items()
+                                if counts.get(t, n) < n)
+                )
+            self.executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
+        idle = 0
+        while idle < _IDLE_SPINS:  # anything else in flight (diagnostics)
+            before = self.recorder.total_messages
+            self.executor.spin_once(timeout_sec=SPIN_TIMEOUT_S / _IDLE_SPINS)
+            idle = idle + 1 if self.recorder.total_messages == before else 0
+
+    def close(self) -> None:
+        """Destroy the nodes and the executor, shut the context down; idempotent."""
+        for node in self.nodes:
+            close = getattr(node, 'close', None)
+            if close is not None:
+                close()
+            if self.executor is not None:
+                self.executor.remove_node(node)
+            node.destroy_node()
+        self.nodes.clear()
+        if self.executor is not None:
+            self.executor.shutdown()
+            self.executor = None
+        if self.context.ok():
+            rclpy.shutdown(context=self.context)
+
+    def __enter__(self) -> InProcessGraph:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()

@@ -1,0 +1,1 @@
+"""Pure-numpy model of the paper's system (no ROS)."""

@@ -1,0 +1,475 @@
+"""
+CBF safety filter (paper eq. 23): the velocity closest to the desired one that keeps h >= 0.
+
+Every control tick solves::
+
+    v* = argmin ||v - v_d||^2   s.t.   grad h_i(x) . v >= -alpha h_i(x)   for every active i
+
+with OSQP, refines the answer to the exact solution of the active set OSQP found, and checks the
+result independently before it is returned. Whatever goes wrong, the output is a finite velocity:
+either one that satisfies every active constraint or zero (hold).
+
+Nothing here depends on ROS.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+import enum
+import itertools
+import math
+import numbers
+import time
+from typing import Any
+
+import numpy as np
+import osqp
+import scipy.sparse as sparse
+
+SPACE_DIM = 3  # the velocity is a 3-D Cartesian vector
+DEFAULT_VELOCITY_SCALE = 1e-3  # m/s: the controller works at mm/s
+DEFAULT_CHECK_TOLERANCE = 1e-9  # m/s: slack allowed by the independent constraint check
+
+# OSQP settings, in the scaled variable z = v / velocity_scale where |z| ~ 1.
+OSQP_EPS_ABS = 1e-8
+OSQP_EPS_REL = 1e-8
+# One ADMM iteration of this 3-variable problem costs ~0.14 us: 1000 iterations bound the solve
+# at ~150 us, well inside a 1 ms tick. Well-posed problems converge in ~50; the rest are
+# degenerate corners (several h ~ 0) that the exact refinement below finishes anyway.
+OSQP_MAX_ITER = 1000
+# Cold start every tick: after a constraint switch or an infeasible tick the previous iterate is
+# a poor (or divergent) start; measured, cold starts need no more iterations than warm ones.
+OSQP_WARM_STARTING = False
+# Fixed iteration-based rho adaptation: the default is already iteration based in OSQP 1.1.3;
+# naming it here guards against a time-based default, which would make results depend on timing.
+OSQP_ADAPTIVE_RHO_INTERVAL = 25
+# Polishing off: in OSQP 1.1.3 it prints 'Polishing not needed' to stdout even with
+# verbose=False, and the exact refinement below does its job better anyway.
+OSQP_POLISHING = False
+
+# Active-set identification from the OSQP answer (scaled units, |z| ~ 1). OSQP's dual of a row
+# whose lower bound is active is <= 0; a row is also taken as active when its residual is tiny.
+DUAL_ACTIVE_THRESHOLD = 1e-6
+RESIDUAL_ACTIVE_THRESHOLD = 1e-6
+# Acceptance of the refined (exact) solution, relative to velocity_scale: multipliers and
+# constraint residuals may be this negative from rounding alone.
+REFINE_TOLERANCE = 1e-9
+# Largest set of seemingly tight rows whose subsets (of up to 3 rows) are tried one by one when
+# the direct refinement fails: 6 rows give at most 41 small solves, ~0.2 ms.
+MAX_ENUMERATED_ROWS = 6
+# Inputs beyond this magnitude (SI units) are rejected like NaN: no real tip position, speed or
+# gradient comes near it, and the bound keeps every product below float overflow.
+MAX_INPUT_MAGNITUDE = 1e12
+
+# OSQP stopped before meeting its tolerances, without detecting infeasibility. Its iterate still
+# names the active set in the degenerate corners where ADMM converges slowly.
+_UNCONVERGED_STATUSES = frozenset(
+    (
+        osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
+        osqp.SolverStatus.OSQP_MAX_ITER_REACHED,
+        osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED,
+    )
+)
+
+
+class FilterStatus(enum.IntEnum):
+    """What the filter did with the desired velocity."""
+
+    NOMINAL = 0  # desired velocity already satisfies every active constraint: returned unchanged
+    ACTIVE = 1  # the QP modified it; solution checked
+    HOLD_INFEASIBLE = 2  # QP infeasible (or solver failed): zero velocity
+    HOLD_CHECK_FAILED = 3  # solver answer failed the independent constraint check: zero velocity
+    INVALID_INPUT = 4  # NaN/inf or wrong shapes in the inputs: zero velocity
+
+
+@dataclass(frozen=True)
+class FilterResult:
+    """
+    Output of one :meth:`CbfSafetyFilter.filter` call.
+
+    :param safe_velocity: The velocity to command (3,), m/s, always finite.
+    :param status: What the filter did.
+    :param constraint_slack: ``grad_i . v + alpha h_i`` (m,), m/s, for active rows (>= 0 up to
+        the check tolerance when the status is ``NOMINAL`` or ``ACTIVE``), ``+inf`` for inactive
+        rows, all NaN when the status is ``INVALID_INPUT``.
+    :param solve_time_s: Wall time spent updating, solving and refining the QP this call, s;
+        0.0 when the solver was not called.
+    """
+
+    safe_velocity: np.ndarray
+    status: FilterStatus
+    constraint_slack: np.ndarray
+    solve_time_s: float
+
+
+class CbfSafetyFilter:
+    """
+    Minimum-deviation velocity filter for a fixed number of barrier constraints.
+
+    The OSQP problem is set up once with the dense m x 3 pattern of the constraint matrix; each
+    call only updates the cost vector, the lower bounds and the matrix values. Rows that are not
+    active get infinite bounds and zero coefficients.
+    """
+
+    def __init__(
+        self,
+        num_constraints: int,
+        *,
+        alpha: float,
+        velocity_scale: float = DEFAULT_VELOCITY_SCALE,
+        check_tolerance: float = DEFAULT_CHECK_TOLERANCE,
+    ) -> None:
+        """
+        Set up the solver.
+
+        :param num_constraints: Number of barrier rows ``m`` (>= 0), fixed for this filter.
+        :param alpha: Class-K gain of ``-alpha h``, 1/s, finite and > 0.
+        :param velocity_scale: Typical speed, m/s; the QP is solved in ``v / velocity_scale`` so
+            that OSQP's tolerances are relative to it.
+        :param check_tolerance: Violation allowed by the final constraint check, m/s, >= 0.
+        :raises TypeError: If ``num_constraints`` is not an integer.
+        :raises ValueError: If a parameter is out of range.
+        """
+        if isinstance(num_constraints, bool) or not isinstance(num_constraints, numbers.Integral):
+            raise TypeError(f'num_constraints must be an integer, got {num_constraints!r}')
+        if num_constraints < 0:
+            raise ValueError(f'num_constraints must be >= 0, got {num_constraints!r}')
+        if not _is_real(velocity_scale) or not math.isfinite(velocity_scale) or (
+            velocity_scale <= 0
+        ):
+            raise ValueError(f'velocity_scale must be finite and > 0, got {velocity_scale!r}')
+        if not _is_real(check_tolerance) or not math.isfinite(check_tolerance) or (
+            check_tolerance < 0
+        ):
+            raise ValueError(f'check_tolerance must be finite and >= 0, got {check_tolerance!r}')
+        self._m = int(num_constraints)
+        self._alpha = 0.0
+        self.alpha = alpha
+        self._scale = float(velocity_scale)
+        self._check_tolerance = float(check_tolerance)
+        self._refine_tolerance = REFINE_TOLERANCE * self._scale
+
+        m = self._m
+        self._zero_velocity = np.zeros(SPACE_DIM)
+        self._nan_slack = np.full(m, np.nan)
+        self._inactive_slack = np.full(m, np.inf)
+        # Work buffers, reused every call.
+        self._q = np.zeros(SPACE_DIM)
+        self._lower = np.empty(m)
+        self._ax = np.zeros(SPACE_DIM * m)
+        # Column-major (CSC) view of the data: _ax_by_column[j, i] is A[i, j].
+        self._ax_by_column = self._ax.reshape(SPACE_DIM, m)
+        self._solver: osqp.OSQP | None = None
+        if m > 0:
+            self._solver = self._setup_solver(m)
+
+    @property
+    def num_constraints(self) -> int:
+        """:return: The number of constraint rows ``m``."""
+        return self._m
+
+    @property
+    def alpha(self) -> float:
+        """:return: Class-K gain, 1/s."""
+        return self._alpha
+
+    @alpha.setter
+    def alpha(self, value: float) -> None:
+        """
+        Set the class-K gain.
+
+        :param value: New gain, 1/s, finite and > 0.
+        :raises ValueError: If it is not a finite number > 0.
+        """
+        if not _is_real(value) or not math.isfinite(value) or value <= 0:
+            raise ValueError(f'alpha must be a finite number > 0, got {value!r}')
+        self._alpha = float(value)
+
+    def filter(
+        self,
+        desired_velocity: Any,
+        barrier_values: Any,
+        barrier_gradients: Any,
+        active: Any,
+    ) -> FilterResult:
+        """
+        Return the safe velocity closest to the desired one.
+
+        Bad inputs never raise: they give a zero velocity with status ``INVALID_INPUT``.
+
+        :param desired_velocity: Nominal velocity (3,), m/s.
+        :param barrier_values: ``h_i(x)`` (m,), m.
+        :param barrier_gradients: ``grad h_i(x)`` (m, 3).
+        :param active: Boolean mask (m,) of the constraints to enforce.
+        :return: The filtered velocity, status, slacks and solver time.
+        """
+        inputs = self._validated(desired_velocity, barrier_values, barrier_gradients, active)
+        if inputs is None:
+            return FilterResult(
+                safe_velocity=self._zero_velocity.copy(),
+                status=FilterStatus.INVALID_INPUT,
+                constraint_slack=self._nan_slack.copy(),
+                solve_time_s=0.0,
+            )
+        desired, values, gradients, mask = inputs
+        bound = -self._alpha * values  # row i requires grad_i . v >= bound_i
+        # Inactive rows get +inf slack, so a single min() decides (ndarray methods: np.all and
+        # friends cost microseconds of wrapper overhead at 1 kHz).
+        slack = np.where(mask, gradients @ desired - bound, np.inf)
+        if self._m == 0 or slack.min() >= 0.0:
+            return FilterResult(
+                safe_velocity=desired,
+                status=FilterStatus.NOMINAL,
+                constraint_slack=slack,
+                solve_time_s=0.0,
+            )
+
+        start = time.perf_counter()
+        velocity = self._solve(desired, bound, gradients, mask)
+        solve_time = time.perf_counter() - start
+        if velocity is None:
+            return self._hold(FilterStatus.HOLD_INFEASIBLE, bound, mask, solve_time)
+        # Independent check of whatever the solver path produced. NaN fails both comparisons.
+        slack = np.where(mask, gradients @ velocity - bound, np.inf)
+        if not (np.abs(velocity).max() < np.inf and slack.min() >= -self._check_tolerance):
+            return self._hold(FilterStatus.HOLD_CHECK_FAILED, bound, mask, solve_time)
+        return FilterResult(
+            safe_velocity=velocity,
+            status=FilterStatus.ACTIVE,
+            constraint_slack=slack,
+            solve_time_s=solve_time,
+        )
+
+    def _setup_solver(self, m: int) -> osqp.OSQP:
+        """
+        Create the OSQP problem ``min 1/2 |z|^2 - z_d . z  s.t.  l <= A z <= inf``.
+
+        :param m: Number of constraint rows, > 0.
+        :return: The solver, with every row unbounded until the first update.
+        """
+        cost = sparse.identity(SPACE_DIM, format='csc', dtype=np.float64)
+        # Built from (data, indices, indptr) with nonzero placeholders: converting a dense array
+        # would drop zero entries, and later Ax updates must find all m * 3 entries stored.
+        row_indices = np.tile(np.arange(m, dtype=np.int64), SPACE_DIM)
+        column_starts = np.arange(0, SPACE_DIM * m + 1, m, dtype=np.int64)
+        matrix = sparse.csc_matrix(
+            (np.ones(SPACE_DIM * m), row_indices, column_starts), shape=(m, SPACE_DIM)
+        )
+        solver = osqp.OSQP()
+        infinity = solver.constant('OSQP_INFTY')
+        self._infinity = infinity
+        solver.setup(
+            cost,
+            np.zeros(SPACE_DIM),
+            matrix,
+            np.full(m, -infinity),
+            np.full(m, infinity),
+            verbose=False,
+            eps_abs=OSQP_EPS_ABS,
+            eps_rel=OSQP_EPS_REL,
+            max_iter=OSQP_MAX_ITER,
+            warm_starting=OSQP_WARM_STARTING,
+            polishing=OSQP_POLISHING,
+            adaptive_rho_interval=OSQP_ADAPTIVE_RHO_INTERVAL,
+        )
+        return solver
+
+    def _solve(
+        self, desired: np.ndarray, bound: np.ndarray, gradients: np.ndarray, mask: np.ndarray
+    ) -> np.ndarray | None:
+        """
+        Solve the QP with OSQP and refine the answer.
+
+        :param desired: Desired velocity (3,), m/s.
+        :param bound: Lower bound of ``grad_i . v`` (m,), m/s.
+        :param gradients: Constraint gradients (m, 3).
+        :param mask: Active rows (m,).
+        :return: The velocity (3,), m/s, not yet checked: the refined solution if it is a KKT
+            point, else OSQP's answer if OSQP converged; ``None`` if the QP is infeasible or
+            neither is available.
+        """
+        solver = self._solver
+        assert solver is not None  # there is at least one active row when this is called
+        scale = self._scale
+        np.divide(desired, -scale, out=self._q)
+        np.divide(bound, scale, out=self._lower)
+        self._lower[~mask] = -self._infinity
+        np.copyto(self._ax_by_column, gradients.T)
+        self._ax_by_column[:, ~mask] = 0.0
+        try:
+            solver.update(q=self._q, l=self._lower, Ax=self._ax)
+            result = solver.solve(raise_error=False)
+        except (ValueError, RuntimeError):
+            return None  # OSQP rejected the data (e.g. overflowed bounds): hold, never raise
+        status = result.info.status_val
+        solved = status == osqp.SolverStatus.OSQP_SOLVED
+        if not (solved or status in _UNCONVERGED_STATUSES):
+            return None  # infeasible, or a solver error
+        z = result.x
+        dual = result.y
+        if not (np.abs(z).max() < np.inf and np.abs(dual).max() < np.inf):
+            return None
+        # An unconverged iterate is only used through the refinement, whose answer carries its
+        # own optimality certificate; the iterate itself is never returned.
+        by_dual = mask & (dual < -DUAL_ACTIVE_THRESHOLD)
+        refined = self._refine(desired, bound, gradients, mask, np.flatnonzero(by_dual))
+        if refined is not None:
+            return refined
+        refined = self._refine_subsets(desired, bound, gradients, mask, z, by_dual)
+        if refined is not None:
+            return refined
+        return z * scale if solved else None
+
+    def _refine_subsets(
+        self,
+        desired: np.ndarray,
+        bound: np.ndarray,
+        gradients: np.ndarray,
+        mask: np.ndarray,
+        z: np.ndarray,
+        by_dual: np.ndarray,
+    ) -> np.ndarray | None:
+        """
+        Refine from every small subset of the rows that look tight.
+
+        Needed in degenerate states (several h ~ 0): OSQP's dual then spreads over dependent rows
+        (more than 3, or a tumor row and its opposite depth row), whose system is singular. In
+        3-D some set of at most 3 independent tight rows always certifies the optimum
+        (Caratheodory), so trying those subsets recovers the exact answer.
+
+        :param desired: Desired velocity (3,), m/s.
+        :param bound: Lower bounds (m,), m/s.
+        :param gradients: Constraint gradients (m, 3).
+        :param mask: Active rows (m,).
+        :param z: OSQP's (scaled) answer (3,).
+        :param by_dual: Rows OSQP's dual marks as tight (m,).
+        :return: The first certified refinement, or ``None``.
+        """
+        # Dual-based identification can also miss a tight row OSQP has not fully resolved yet.
+        by_residual = gradients @ z - self._lower <= RESIDUAL_ACTIVE_THRESHOLD
+        candidates = np.flatnonzero(mask & (by_dual | by_residual))
+        if candidates.size > MAX_ENUMERATED_ROWS:
+            return None  # too many subsets for one tick: OSQP's own answer has to do
+        for size in range(1, min(SPACE_DIM, candidates.size) + 1):
+            for rows in itertools.combinations(candidates, size):
+                refined = self._refine(desired, bound, gradients, mask, np.array(rows))
+                if refined is not None:
+                    return refined
+        return None
+
+    def _refine(
+        self,
+        desired: np.ndarray,
+        bound: np.ndarray,
+        gradients: np.ndarray,
+        mask: np.ndarray,
+        rows: np.ndarray,
+    ) -> np.ndarray | None:
+        """
+        Exact minimiser when exactly the given rows hold with equality.
+
+        Solves ``v = v_d + G^T lam``, ``G v = b`` for the tight rows. The result is kept only if
+        it is a KKT point of the whole QP (``lam >= 0``, every active row satisfied), which for
+        this strictly convex problem makes it the unique optimum.
+
+        :param desired: Desired velocity (3,), m/s.
+        :param bound: Lower bounds (m,), m/s.
+        :param gradients: Constraint gradients (m, 3).
+        :param mask: Active rows (m,).
+        :param rows: Indices of the rows assumed to hold with equality (active rows).
+        :return: The refined velocity (3,), m/s, or ``None`` if it is not a KKT point.
+        """
+        if rows.size == 0:
+            return None  # would be the desired velocity, which is known to be unsafe
+        g = gradients[rows]
+        rhs = bound[rows] - g @ desired
+        if rows.size == 1:
+            # The common case, in closed form (np.linalg.solve costs ~5 us of overhead).
+            norm_squared = g[0] @ g[0]
+            if not norm_squared > 0.0:
+                return None
+            multipliers = rhs / norm_squared
+        else:
+            try:
+                multipliers = np.linalg.solve(g @ g.T, rhs)
+            except np.linalg.LinAlgError:
+                return None  # dependent rows: keep OSQP's answer
+        velocity = desired + g.T @ multipliers
+        tolerance = self._refine_tolerance
+        slack = np.where(mask, gradients @ velocity - bound, np.inf)
+        # NaN (from a nearly singular system) fails every comparison and is rejected.
+        if not (
+            multipliers.min() >= -tolerance
+            and slack.min() >= -tolerance
+            and np.abs(slack[rows]).max() <= tolerance
+        ):
+            return None
+        return velocity
+
+    def _hold(
+        self, status: FilterStatus, bound: np.ndarray, mask: np.ndarray, solve_time: float
+    ) -> FilterResult:
+        """
+        Zero-velocity result.
+
+        :param status: Why the filter holds.
+        :param bound: Lower bounds (m,), m/s; the slack of zero velocity is ``-bound``.
+        :param mask: Active rows (m,).
+        :param solve_time: Time spent in the solver, s.
+        :return: The hold result.
+        """
+        return FilterResult(
+            safe_velocity=self._zero_velocity.copy(),
+            status=status,
+            constraint_slack=np.where(mask, -bound, np.inf),
+            solve_time_s=solve_time,
+        )
+
+    def _validated(
+        self, desired_velocity: Any, barrier_values: Any, barrier_gradients: Any, active: Any
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+        """
+        Convert and check the inputs of :meth:`filter`.
+
+        :param desired_velocity: Nominal velocity, expected (3,) finite.
+        :param barrier_values: Barrier values, expected (m,) finite.
+        :param barrier_gradients: Barrier gradients, expected (m, 3) finite.
+        :param active: Active mask, expected (m,) of dtype bool.
+        :return: Float64 copies (and the mask) if everything is valid (finite and at most
+            :data:`MAX_INPUT_MAGNITUDE` in magnitude), else ``None``.
+        """
+        m = self._m
+        try:
+            # Copies: the caller may reuse its buffers, and NOMINAL returns `desired` itself.
+            desired = np.array(desired_velocity, dtype=np.float64)
+            values = np.array(barrier_values, dtype=np.float64)
+            gradients = np.array(barrier_gradients, dtype=np.float64)
+            mask = np.array(active)
+        except (TypeError, ValueError, OverflowError):
+            return None
+        if (
+            desired.shape != (SPACE_DIM,)
+            or values.shape != (m,)
+            or gradients.shape != (m, SPACE_DIM)
+            or mask.shape != (m,)
+            or mask.dtype != np.bool_
+        ):
+            return None
+        # `abs(nan) <= limit` is false, so this rejects NaN and inf as well as absurd values
+        # (max() propagates NaN). Empty arrays (m == 0) have no maximum and are skipped.
+        limit = MAX_INPUT_MAGNITUDE
+        if not np.abs(desired).max() <= limit or (
+            m > 0 and not (np.abs(values).max() <= limit and np.abs(gradients).max() <= limit)
+        ):
+            return None
+        return desired, values, gradients, mask
+
+
+def _is_real(value: Any) -> bool:
+    """
+    Tell whether a value is a real number (bools excluded).
+
+    :param value: Anything.
+    :return: True for int/float-like values other than bool.
+    """
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)

@@ -1,0 +1,152 @@
+"""
+The closed loop in pure numpy, step by step, calling exactly what the nodes call.
+
+Per tick k, in the node graph's order: the plant's state at t_k -> planner (desired velocity) ->
+safety filter (safe set, activation, QP) -> velocity controller (effort) -> plant step to k+1.
+The node graph and this loop produce the same floats (the tests compare them).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from esd_ros.model.cbf_filter import CbfSafetyFilter, FilterStatus
+from esd_ros.model.controller import DEFAULT_KD, VelocityController
+from esd_ros.model.defaults import (
+    DEFAULT_ALPHA,
+    DEFAULT_CHECK_TOLERANCE,
+    DEFAULT_RATE_HZ,
+    DEFAULT_VELOCITY_SCALE,
+)
+from esd_ros.model.planner import DEFAULT_KP, CutPlanner
+from esd_ros.model.plant import EndoscopePlant
+from esd_ros.model.robot import EndoscopeRobot
+from esd_ros.model.safe_set import ConstraintActivation, SafeSet
+from esd_ros.model.scenario import Scenario
+from esd_ros.model.timebase import period_ns, seconds, tick_count
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    rate_hz: float = DEFAULT_RATE_HZ
+    duration: float | None = None   # s; None: the scenario's (default path time + 2 s)
+    alpha: float | None = None      # 1/s; None: the scenario's, else DEFAULT_ALPHA
+    kp: float = DEFAULT_KP
+    kd: Sequence[float] = DEFAULT_KD
+    velocity_scale: float = DEFAULT_VELOCITY_SCALE
+    check_tolerance: float = DEFAULT_CHECK_TOLERANCE
+
+
+@dataclass(frozen=True)
+class SimTrajectory:
+    """One row per plant tick 0..N (the command row N is computed but not applied)."""
+
+    labels: tuple[str, ...]
+    time_ns: np.ndarray            # (N+1,)
+    joint_positions: np.ndarray    # (N+1, 3)
+    joint_velocities: np.ndarray   # (N+1, 3)
+    tip_positions: np.ndarray      # (N+1, 3)
+    tip_velocities: np.ndarray     # (N+1, 3)
+    references: np.ndarray         # (N+1, 3)
+    desired_velocities: np.ndarray  # (N+1, 3)
+    safe_velocities: np.ndarray    # (N+1, 3)
+    efforts: np.ndarray            # (N+1, 3)
+    barrier_values: np.ndarray     # (N+1, m)
+    statuses: np.ndarray           # (N+1,) FilterStatus values
+
+    @property
+    def times(self) -> np.ndarray:
+        """:return: tick times (s)."""
+        return self.time_ns / 1e9
+
+
+def effective_alpha(scenario: Scenario, alpha: float | None) -> float:
+    """
+    Return the CBF gain in effect.
+
+    :param scenario: the scenario.
+    :param alpha: an override, or None.
+    :return: the CBF gain in effect (1/s).
+    """
+    if alpha is not None:
+        return alpha
+    return scenario.alpha if scenario.alpha is not None else DEFAULT_ALPHA
+
+
+def simulate(scenario: Scenario, config: SimConfig | None = None) -> SimTrajectory:
+    """
+    Run the closed loop of a scenario.
+
+    :param scenario: the validated scenario.
+    :param config: rates, gains and overrides.
+    :return: the trajectory, one row per plant tick.
+    """
+    config = config or SimConfig()
+    robot = EndoscopeRobot()
+    planner = CutPlanner(scenario, kp=config.kp)
+    safe_set = SafeSet.from_scenario(scenario)
+    activation = ConstraintActivation(safe_set)
+    cbf = CbfSafetyFilter(
+        safe_set.size,
+        alpha=effective_alpha(scenario, config.alpha),
+        velocity_scale=config.velocity_scale,
+        check_tolerance=config.check_tolerance,
+    )
+    controller = VelocityController(robot, config.kd)
+    tick_period_ns = period_ns(config.rate_hz)
+    plant = EndoscopePlant.at_tip_position(scenario.start, tick_period_ns, robot)
+    run_s = config.duration if config.duration is not None else planner.duration
+    final_tick = tick_count(run_s, tick_period_ns)
+
+    rows = final_tick + 1
+    time_ns = np.zeros(rows, dtype=np.int64)
+    arrays = {name: np.zeros((rows, 3)) for name in (
+        'q', 'qd', 'x', 'xd_meas', 'ref', 'desired', 'safe', 'effort')}
+    barrier_values = np.zeros((rows, safe_set.size))
+    statuses = np.zeros(rows, dtype=np.int64)
+    start_ns = plant.time_ns
+    for tick in range(rows):
+        state = plant.state
+        position = state.tip_position
+        reference, _, desired = planner.desired_velocity(
+            seconds(state.time_ns - start_ns), position
+        )
+        values, gradients = safe_set.evaluate(position)
+        result = cbf.filter(desired, values, gradients, activation.update(values))
+        effort = controller.effort(state.joint_positions, state.joint_velocities,
+                                   result.safe_velocity)
+        time_ns[tick] = state.time_ns
+        for name, value in (
+            ('q', state.joint_positions), ('qd', state.joint_velocities), ('x', position),
+            ('xd_meas', state.tip_velocity), ('ref', reference), ('desired', desired),
+            ('safe', result.safe_velocity), ('effort', effort),
+        ):
+            arrays[name][tick] = value
+        barrier_values[tick] = values
+        statuses[tick] = int(result.status)
+        if tick < final_tick:
+            plant.step(effort)
+    return SimTrajectory(
+        labels=safe_set.labels,
+        time_ns=time_ns,
+        joint_positions=arrays['q'],
+        joint_velocities=arrays['qd'],
+        tip_positions=arrays['x'],
+        tip_velocities=arrays['xd_meas'],
+        references=arrays['ref'],
+        desired_velocities=arrays['desired'],
+        safe_velocities=arrays['safe'],
+        efforts=arrays['effort'],
+        barrier_values=barrier_values,
+        statuses=statuses,
+    )
+
+
+def hold_count(trajectory: SimTrajectory) -> int:
+    """:return: ticks where the filter held zero velocity (infeasible, check failed, bad input)."""
+    holds = (FilterStatus.HOLD_INFEASIBLE, FilterStatus.HOLD_CHECK_FAILED,
+             FilterStatus.INVALID_INPUT)
+    return int(np.isin(trajectory.statuses, [int(status) for status in holds]).sum())

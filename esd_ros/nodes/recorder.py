@@ -1,0 +1,86 @@
+"""
+recorder node: every topic of the contract, serialized as received, into a rosbag2 MCAP bag.
+
+Subscriptions are raw (CDR bytes straight to the writer, no deserialization), reliable and deep
+enough that a lockstep burst never drops a message; the bag is closed (MCAP summary and
+metadata.yaml written) at the end and on Ctrl-C, with every message received.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+from rclpy.node import Node
+
+from esd_ros.bag_writer import BagWriter, Compression
+from esd_ros.nodes.common import declare, run_node
+from esd_ros.topics import RECORDED_TOPICS, RECORDER, RECORDER_QUEUE_DEPTH, topic_qos
+
+
+class RecorderNode(Node):
+    """Record the contract's topics to MCAP."""
+
+    def __init__(self, **kwargs: object) -> None:
+        super().__init__(RECORDER, **kwargs)
+        bag = declare(
+            self, 'bag', '', 'Output bag directory (must not exist yet)', read_only=True,
+        )
+        if not bag:
+            raise ValueError('recorder: parameter `bag` (output directory) is required')
+        topics = declare(
+            self, 'topics', [spec.name for spec in RECORDED_TOPICS],
+            'Topics to record (default: every topic of the contract)',
+            array_of=str, read_only=True,
+        )
+        compression = Compression.parse(declare(
+            self, 'compression', Compression.NONE.value,
+            'MCAP chunk compression: none or zstd', read_only=True,
+        ))
+        queue_depth = declare(
+            self, 'queue_depth', RECORDER_QUEUE_DEPTH,
+            'Subscription queue depth (messages) per topic', low=1, high=100000, read_only=True,
+        )
+        specs = {spec.name: spec for spec in RECORDED_TOPICS}
+        unknown = [topic for topic in topics if topic not in specs]
+        if unknown:
+            raise ValueError(
+                f'recorder: unknown topics {unknown} (known: {", ".join(specs)})'
+            )
+        self.bag_path = Path(bag)
+        self._writer = BagWriter(self.bag_path, compression=compression)
+        self.message_counts: dict[str, int] = {}
+        for topic in topics:
+            spec = specs[topic]
+            qos = topic_qos(topic, depth=queue_depth)
+            connection = self._writer.add_topic(topic, spec.type_name, qos)
+            self.message_counts[topic] = 0
+            self.create_subscription(
+                spec.message_class, topic, self._make_callback(topic, connection), qos, raw=True
+            )
+        self.get_logger().info(f'recording {len(topics)} topics to {self.bag_path}')
+
+    def _make_callback(self, topic: str, connection: object):  # noqa: ANN202 - a closure
+        def on_message(serialized: bytes) -> None:
+            self._writer.write(connection, self.get_clock().now().nanoseconds, serialized)
+            self.message_counts[topic] += 1
+
+        return on_message
+
+    @property
+    def total_messages(self) -> int:
+        """:return: messages written so far, all topics."""
+        return sum(self.message_counts.values())
+
+    def close(self) -> None:
+        """Finish the bag (summary and metadata); idempotent."""
+        self._writer.close()
+
+
+def main(args: Sequence[str] | None = None) -> int:
+    """Run the recorder node (``ros2 run esd_ros recorder --ros-args -p bag:=DIR``)."""
+    return run_node(RecorderNode, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

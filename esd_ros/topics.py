@@ -1,0 +1,176 @@
+"""
+The one table of topics, message types and QoS (design.md section 3).
+
+Nodes, the recorder, the in-process graph and the offline tools all read it, so a topic's name,
+type and QoS are written down exactly once.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+import enum
+import importlib
+
+from rclpy.qos import (
+    DurabilityPolicy,
+    HistoryPolicy,
+    QoSProfile,
+    ReliabilityPolicy,
+)
+
+BASE_FRAME = 'base_link'
+CONTROL_QUEUE_DEPTH = 10
+# The recorder must never drop a message in lockstep bursts: it is the evidence.
+RECORDER_QUEUE_DEPTH = 1000
+
+
+class QosClass(enum.Enum):
+    CONTROL = 'control'    # reliable keep-last: state, references and commands
+    LATCHED = 'latched'    # reliable transient-local depth 1: late joiners get the last value
+    CLOCK = 'clock'        # /clock: reliable publisher, compatible with rclpy's best-effort reader
+
+
+@dataclass(frozen=True)
+class TopicSpec:
+    name: str
+    type_name: str         # ROS 2 type name, e.g. 'geometry_msgs/msg/PoseStamped'
+    qos_class: QosClass
+    publisher: str         # node that publishes it
+    subscribers: tuple[str, ...]  # contract nodes that subscribe to it (recorder not listed)
+
+    @property
+    def message_class(self) -> type:
+        """:return: the rclpy message class of this topic."""
+        return message_class(self.type_name)
+
+
+PLANNER = 'planner'
+SAFETY_FILTER = 'safety_filter'
+VELOCITY_CONTROLLER = 'velocity_controller'
+ENDOSCOPE_PLANT = 'endoscope_plant'
+RECORDER = 'recorder'
+CONTRACT_NODES = (PLANNER, SAFETY_FILTER, VELOCITY_CONTROLLER, ENDOSCOPE_PLANT, RECORDER)
+
+SCENARIO = '/scenario'
+REFERENCE_PATH = '/reference_path'
+REFERENCE = '/reference'
+DESIRED_TWIST = '/desired_twist'
+MARKERS = '/markers'
+SAFE_TWIST = '/safe_twist'
+BARRIER = '/barrier'
+JOINT_COMMAND = '/joint_command'
+JOINT_STATES = '/joint_states'
+EE_POSE = '/ee_pose'
+EE_TWIST = '/ee_twist'
+CLOCK = '/clock'
+DIAGNOSTICS = '/diagnostics'
+
+TOPICS: dict[str, TopicSpec] = {
+    spec.name: spec
+    for spec in (
+        TopicSpec(SCENARIO, 'std_msgs/msg/String', QosClass.LATCHED, PLANNER, ()),
+        TopicSpec(REFERENCE_PATH, 'nav_msgs/msg/Path', QosClass.LATCHED, PLANNER, ()),
+        TopicSpec(REFERENCE, 'geometry_msgs/msg/PointStamped', QosClass.CONTROL, PLANNER, ()),
+        TopicSpec(
+            DESIRED_TWIST,
+            'geometry_msgs/msg/TwistStamped',
+            QosClass.CONTROL,
+            PLANNER,
+            (SAFETY_FILTER,),
+        ),
+        TopicSpec(MARKERS, 'visualization_msgs/msg/MarkerArray', QosClass.LATCHED, PLANNER, ()),
+        TopicSpec(
+            SAFE_TWIST,
+            'geometry_msgs/msg/TwistStamped',
+            QosClass.CONTROL,
+            SAFETY_FILTER,
+            (VELOCITY_CONTROLLER,),
+        ),
+        TopicSpec(BARRIER, 'std_msgs/msg/Float64MultiArray', QosClass.CONTROL, SAFETY_FILTER, ()),
+        TopicSpec(
+            JOINT_COMMAND,
+            'std_msgs/msg/Float64MultiArray',
+            QosClass.CONTROL,
+            VELOCITY_CONTROLLER,
+            (ENDOSCOPE_PLANT,),
+        ),
+        TopicSpec(
+            JOINT_STATES,
+            'sensor_msgs/msg/JointState',
+            QosClass.CONTROL,
+            ENDOSCOPE_PLANT,
+            (VELOCITY_CONTROLLER,),
+        ),
+        TopicSpec(
+            EE_POSE,
+            'geometry_msgs/msg/PoseStamped',
+            QosClass.CONTROL,
+            ENDOSCOPE_PLANT,
+            (PLANNER, SAFETY_FILTER),
+        ),
+        TopicSpec(
+            EE_TWIST, 'geometry_msgs/msg/TwistStamped', QosClass.CONTROL, ENDOSCOPE_PLANT, ()
+        ),
+        TopicSpec(CLOCK, 'rosgraph_msgs/msg/Clock', QosClass.CLOCK, ENDOSCOPE_PLANT, ()),
+    )
+}
+# /diagnostics has one publisher per node; it is recorded like the rest.
+DIAGNOSTICS_SPEC = TopicSpec(
+    DIAGNOSTICS, 'diagnostic_msgs/msg/DiagnosticArray', QosClass.CONTROL, '*', ()
+)
+RECORDED_TOPICS: tuple[TopicSpec, ...] = (*TOPICS.values(), DIAGNOSTICS_SPEC)
+
+
+def qos_profile(qos_class: QosClass, *, depth: int | None = None) -> QoSProfile:
+    """
+    Build the QoS profile of a topic class.
+
+    :param qos_class: the topic's class.
+    :param depth: keep-last depth override (the recorder reads with a deeper queue).
+    :return: a new profile.
+    """
+    if qos_class is QosClass.LATCHED:
+        return QoSProfile(
+            history=HistoryPolicy.KEEP_LAST,
+            depth=1 if depth is None else depth,
+            reliability=ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.TRANSIENT_LOCAL,
+        )
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=CONTROL_QUEUE_DEPTH if depth is None else depth,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.VOLATILE,
+    )
+
+
+def topic_qos(name: str, *, depth: int | None = None) -> QoSProfile:
+    """
+    Return the QoS profile of a contract topic.
+
+    :param name: a topic of the contract.
+    :param depth: keep-last depth override.
+    :return: its QoS profile.
+    """
+    spec = DIAGNOSTICS_SPEC if name == DIAGNOSTICS else TOPICS[name]
+    return qos_profile(spec.qos_class, depth=depth)
+
+
+def message_class(type_name: str) -> type:
+    """
+    Import a message class from its ROS 2 type name.
+
+    :param type_name: e.g. 'geometry_msgs/msg/PoseStamped'.
+    :return: the class.
+    """
+    package, kind, name = type_name.split('/')
+    return getattr(importlib.import_module(f'{package}.{kind}'), name)
+
+# One message per plant tick on each of these in lockstep (the drain and the tests count them).
+PER_TICK_TOPICS = (
+    CLOCK, JOINT_STATES, EE_TWIST, EE_POSE, REFERENCE, DESIRED_TWIST, SAFE_TWIST, BARRIER,
+    JOINT_COMMAND,
+)
+LATCHED_TOPICS = tuple(
+    name for name, spec in TOPICS.items() if spec.qos_class is QosClass.LATCHED
+)

@@ -1,0 +1,82 @@
+"""ament_python package definition for esd_ros."""
+
+from glob import glob
+import os
+
+from setuptools import find_packages, setup
+
+PACKAGE_NAME = 'esd_ros'
+
+# The ROS 2 Kilted wheels from PyPI make a plain venv a working ROS 2 client. Inside a sourced
+# ROS 2 installation (AMENT_PREFIX_PATH set, or ESD_ROS_SYSTEM_ROS=1) the distro provides them,
+# and pip must not install a second copy beside it.
+ROS_WHEELS = [
+    'ros-rclpy>=9.1,<10',
+    'ros-rmw-fastrtps-cpp>=9.3,<10',
+    'ros-std-msgs>=5.5,<6',
+    'ros-geometry-msgs>=5.5,<6',
+    'ros-sensor-msgs>=5.5,<6',
+    'ros-nav-msgs>=5.5,<6',
+    'ros-visualization-msgs>=5.5,<6',
+    'ros-diagnostic-msgs>=5.5,<6',
+    'ros-rosgraph-msgs>=2.3,<3',
+]
+USE_SYSTEM_ROS = bool(os.environ.get('AMENT_PREFIX_PATH')) or os.environ.get(
+    'ESD_ROS_SYSTEM_ROS', ''
+) not in ('', '0')
+
+NODE_EXECUTABLES = {
+    'planner': 'esd_ros.nodes.planner:main',
+    'safety_filter': 'esd_ros.nodes.safety_filter:main',
+    'velocity_controller': 'esd_ros.nodes.velocity_controller:main',
+    'endoscope_plant': 'esd_ros.nodes.endoscope_plant:main',
+    'recorder': 'esd_ros.nodes.recorder:main',
+}
+
+
+def _share(*parts: str) -> str:
+    return os.path.join('share', PACKAGE_NAME, *parts)
+
+
+setup(
+    name=PACKAGE_NAME,
+    version='0.1.0',
+    packages=find_packages(exclude=['test']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE_NAME]),
+        (_share(), ['package.xml']),
+        (_share('config'), glob('config/*.yaml')),
+        (_share('config', 'scenarios'), glob('config/scenarios/*.yaml')),
+        (_share('urdf'), glob('urdf/*.urdf')),
+        (_share('launch'), glob('launch/*.launch.py')),
+    ],
+    python_requires='>=3.10',
+    install_requires=[
+        'setuptools',
+        'numpy>=1.26,<3',
+        'scipy>=1.11,<2',
+        'osqp>=1.0,<2',
+        'rosbags>=0.11.9,<0.12',
+        'mcap>=1.2,<2',
+        'PyYAML>=6.0,<7',
+    ]
+    + ([] if USE_SYSTEM_ROS else ROS_WHEELS),
+    extras_require={
+        'test': [
+            'pytest>=8',
+            'hypothesis>=6.100',
+            'pin>=3.0',
+            'ruff>=0.6',
+        ],
+    },
+    zip_safe=True,
+    maintainer='esd_ros maintainers',
+    maintainer_email='maintainers@esd-ros.invalid',
+    description='Model-free CBF safety filter for robotic endoscopic submucosal dissection.',
+    license='Apache-2.0',
+    tests_require=['pytest'],
+    entry_points={
+        'console_scripts': ['esd = esd_ros.cli:main']
+        + [f'{name} = {target}' for name, target in NODE_EXECUTABLES.items()],
+    },
+)

@@ -1,0 +1,479 @@
+"""
+Property-based tests of esd_ros.model.cbf_filter against an independent brute-force QP solution.
+
+The reference enumerates every subset of the active constraints, solves the KKT equality system
+of each with numpy and keeps the cheapest candidate that is primal feasible with nonnegative
+multipliers: slow, but exact and sharing no code with the filter.
+"""
+
+import itertools
+import math
+
+from hypothesis import given, settings
+from hypothesis import strategies as st
+import numpy as np
+import pytest
+
+from esd_ros.model.cbf_filter import CbfSafetyFilter, FilterResult, FilterStatus
+from esd_ros.model.safe_set import BarrierSpec, ConstraintKind, SafeSet
+
+CONSTRAINT_TOLERANCE = 1e-9  # m/s, the filter's guarantee on every active constraint
+MATCH_TOLERANCE = 1e-9  # m/s, agreement with the brute-force reference
+REFERENCE_TOLERANCE = 1e-12  # m/s, feasibility / multiplier slack inside the reference
+EXAMPLES = 300
+HOLDS = (FilterStatus.HOLD_INFEASIBLE, FilterStatus.HOLD_CHECK_FAILED)
+
+# --- independent reference -----------------------------------------------------------------
+
+
+def brute_force_qp(desired, values, gradients, active, alpha):
+    """
+    Solve min |v - v_d|^2 s.t. g_i . v >= -alpha h_i (active i) by active-set enumeration.
+
+    :return: The optimal velocity, or None if no subset gives a feasible KKT point.
+    """
+    rows = np.flatnonzero(active)
+    bound = -alpha * np.asarray(values)
+    best, best_cost = None, math.inf
+    for size in range(len(rows) + 1):
+        for subset in itertools.combinations(rows, size):
+            subset = list(subset)
+            g = gradients[subset].reshape(size, 3)
+            if size and np.linalg.matrix_rank(g) < size:
+                continue  # dependent rows: an independent subset gives the same point
+            # [I  -G^T] [v  ]   [v_d]
+            # [G   0  ] [lam] = [b  ]
+            kkt = np.zeros((3 + size, 3 + size))
+            kkt[:3, :3] = np.eye(3)
+            kkt[:3, 3:] = -g.T
+            kkt[3:, :3] = g
+            rhs = np.concatenate([desired, bound[subset]])
+            solution = np.linalg.solve(kkt, rhs)
+            velocity, multipliers = solution[:3], solution[3:]
+            if np.any(multipliers < -REFERENCE_TOLERANCE):
+                continue
+            if np.any(gradients[rows] @ velocity - bound[rows] < -REFERENCE_TOLERANCE):
+                continue
+            cost = float(np.sum((velocity - desired) ** 2))
+            if cost < best_cost:
+                best, best_cost = velocity, cost
+    return best
+
+
+def active_slack(result_velocity, values, gradients, active, alpha):
+    return (gradients @ result_velocity + alpha * np.asarray(values))[active]
+
+
+# --- problem generation --------------------------------------------------------------------
+
+unit_component = st.floats(-1.0, 1.0, allow_nan=False, allow_infinity=False)
+direction = st.tuples(unit_component, unit_component, unit_component).filter(
+    lambda v: math.hypot(*v) > 0.1
+)
+speed_component = st.floats(-0.01, 0.01, allow_nan=False, allow_infinity=False)  # m/s
+alphas = st.floats(0.05, 5.0, allow_nan=False, allow_infinity=False)
+
+
+def unit(vector):
+    vector = np.asarray(vector, dtype=float)
+    return vector / np.linalg.norm(vector)
+
+
+@st.composite
+def barrier_problems(draw, allow_depth=True):
+    """
+    Tip outside the margins of 1..4 random spheres, optionally with a depth row.
+
+    :return: (safe_set, position, values, gradients, active).
+    """
+    position = np.array(draw(st.tuples(*[st.floats(-0.05, 0.05)] * 3)))
+    specs = []
+    for index in range(draw(st.integers(1, 4))):
+        distance = draw(st.floats(1e-3, 0.02))
+        margin = distance * draw(st.floats(0.05, 1.0))  # h = distance - margin >= 0
+        center = position - distance * unit(draw(direction))
+        specs.append(BarrierSpec(f'tumor/t{index}', ConstraintKind.TUMOR, tuple(center), margin))
+    depth_state = draw(st.sampled_from(['none', 'inside', 'latched_outside', 'not_entered']))
+    if not allow_depth:
+        depth_state = 'none'
+    if depth_state != 'none':
+        host = specs[draw(st.integers(0, len(specs) - 1))]
+        distance = float(np.linalg.norm(position - np.array(host.center)))
+        if depth_state == 'inside':
+            shell = distance * draw(st.floats(1.0, 2.0))  # h >= 0
+        else:
+            shell = distance * draw(st.floats(0.5, 0.999))  # h < 0: left the shell
+        shell = max(shell, host.radius * 1.01)
+        specs.append(BarrierSpec('depth/host', ConstraintKind.DEPTH, host.center, shell))
+    safe_set = SafeSet(specs)
+    values, gradients = safe_set.evaluate(position)
+    active = np.ones(safe_set.size, dtype=bool)
+    if depth_state == 'not_entered' and values[-1] < 0:
+        active[-1] = False
+    return safe_set, position, values, gradients, active
+
+
+def make_filter(size, alpha):
+    return CbfSafetyFilter(size, alpha=alpha)
+
+
+# --- properties ----------------------------------------------------------------------------
+
+
+@settings(max_examples=EXAMPLES, deadline=None)
+@given(problem=barrier_problems(), desired=st.tuples(*[speed_component] * 3), alpha=alphas)
+def test_output_is_safe_and_matches_the_reference(problem, desired, alpha):
+    _, _, values, gradients, active = problem
+    desired = np.array(desired)
+    result = make_filter(len(values), alpha).filter(desired, values, gradients, active)
+    reference = brute_force_qp(desired, values, gradients, active, alpha)
+
+    assert isinstance(result, FilterResult)
+    assert result.safe_velocity.shape == (3,)
+    assert np.all(np.isfinite(result.safe_velocity))
+    assert result.constraint_slack.shape == values.shape
+    assert np.all(result.constraint_slack[~active] == math.inf)
+    if result.status in (FilterStatus.NOMINAL, FilterStatus.ACTIVE):
+        slack = active_slack(result.safe_velocity, values, gradients, active, alpha)
+        assert np.all(slack >= -CONSTRAINT_TOLERANCE)
+        np.testing.assert_allclose(result.constraint_slack[active], slack, rtol=0, atol=1e-15)
+    if reference is None:
+        # Infeasible (a depth row latched outside can conflict with a tumor): hold or a
+        # velocity that is still safe to the tolerance.
+        assert result.status in (*HOLDS, FilterStatus.ACTIVE)
+        if result.status in HOLDS:
+            assert np.array_equal(result.safe_velocity, np.zeros(3))
+        return
+    assert result.status in (FilterStatus.NOMINAL, FilterStatus.ACTIVE), result.status
+    assert np.max(np.abs(result.safe_velocity - reference)) <= MATCH_TOLERANCE
+    if result.status is FilterStatus.NOMINAL:
+        assert result.solve_time_s == 0.0
+    else:
+        assert result.solve_time_s > 0.0
+
+
+@settings(max_examples=EXAMPLES, deadline=None)
+@given(problem=barrier_problems(), desired=st.tuples(*[speed_component] * 3), alpha=alphas)
+def test_safe_desired_velocity_is_returned_unchanged(problem, desired, alpha):
+    _, _, values, gradients, active = problem
+    desired = np.array(desired)
+    slack = active_slack(desired, values, gradients, active, alpha)
+    result = make_filter(len(values), alpha).filter(desired, values, gradients, active)
+    if np.all(slack >= 0.0):
+        assert result.status is FilterStatus.NOMINAL
+        assert result.safe_velocity.tobytes() == desired.tobytes()
+        assert result.safe_velocity is not desired
+    else:
+        assert result.status is not FilterStatus.NOMINAL
+        assert not np.array_equal(result.safe_velocity, desired)
+
+
+@settings(max_examples=EXAMPLES, deadline=None)
+@given(
+    problem=barrier_problems(allow_depth=False),
+    heading=direction,
+    speed=st.floats(0.0, 0.02),
+    alpha=alphas,
+)
+def test_velocity_scaled_into_the_safe_set_is_nominal(problem, heading, speed, alpha):
+    _, _, values, gradients, active = problem
+    heading = unit(heading)
+    rates = gradients @ heading  # every h >= 0 here, so a short enough step is safe
+    approaching = rates < 0
+    limit = np.min(alpha * values[approaching] / -rates[approaching], initial=math.inf)
+    desired = heading * min(speed, 0.5 * limit)
+    result = make_filter(len(values), alpha).filter(desired, values, gradients, active)
+    assert result.status is FilterStatus.NOMINAL
+    assert result.safe_velocity.tobytes() == desired.tobytes()
+
+
+@settings(max_examples=EXAMPLES, deadline=None)
+@given(
+    axis=direction,
+    depths=st.tuples(st.floats(0.01, 1.0), st.floats(0.01, 1.0)),
+    distance=st.floats(1e-3, 0.02),
+    desired=st.tuples(*[speed_component] * 3),
+    alpha=alphas,
+    extra=st.integers(0, 2),
+    seed=st.integers(0, 2**32 - 1),
+)
+def test_conflicting_constraints_hold(axis, depths, distance, desired, alpha, extra, seed):
+    # The tip is inside two opposite margins: one requires moving along +axis, the other -axis.
+    axis = unit(axis)
+    position = np.zeros(3)
+    specs = [
+        BarrierSpec('tumor/plus', ConstraintKind.TUMOR, tuple(distance * axis),
+                    distance * (1 + depths[0])),
+        BarrierSpec('tumor/minus', ConstraintKind.TUMOR, tuple(-distance * axis),
+                    distance * (1 + depths[1])),
+    ]
+    rng = np.random.default_rng(seed)
+    for index in range(extra):
+        center = rng.normal(size=3) * 0.02
+        specs.append(BarrierSpec(f'tumor/x{index}', ConstraintKind.TUMOR, tuple(center),
+                                 0.5 * float(np.linalg.norm(center))))
+    values, gradients = SafeSet(specs).evaluate(position)
+    active = np.ones(len(specs), dtype=bool)
+    assert brute_force_qp(np.array(desired), values, gradients, active, alpha) is None
+    result = make_filter(len(specs), alpha).filter(desired, values, gradients, active)
+    assert result.status in HOLDS
+    assert np.array_equal(result.safe_velocity, np.zeros(3))
+    assert np.all(np.isfinite(result.safe_velocity))
+    np.testing.assert_allclose(result.constraint_slack, alpha * values, rtol=0, atol=1e-18)
+
+
+def test_tumor_and_depth_with_inverted_radii_hold():
+    # A (mis-configured) depth shell smaller than the margin: both rows violated, opposite.
+    specs = [
+        BarrierSpec('tumor/a', ConstraintKind.TUMOR, (0.0, 0.0, 0.0), 0.01),
+        BarrierSpec('depth/a', ConstraintKind.DEPTH, (0.0, 0.0, 0.0), 0.004),
+    ]
+    values, gradients = SafeSet(specs).evaluate((0.006, 0.0, 0.0))
+    result = make_filter(2, 1.0).filter([1e-3, 0.0, 0.0], values, gradients, [True, True])
+    assert result.status in HOLDS
+    assert np.array_equal(result.safe_velocity, np.zeros(3))
+
+
+@pytest.mark.parametrize('clearance', [0.0, 1e-15, 1e-12, 1e-9])
+def test_degenerate_corner_matches_the_reference(clearance):
+    # Three margins and a depth shell all touching the tip (h ~ 0): the feasible set is a thin
+    # cone, OSQP's dual is degenerate and ADMM converges slowly; the refinement must still give
+    # the exact answer.
+    position = np.array([0.001, -0.002, 0.003])
+    specs = []
+    for index, heading in enumerate([(1, 0, 0), (-0.5, 0.8, 0.1), (-0.4, -0.7, 0.6)]):
+        center = position - 0.01 * unit(heading)
+        specs.append(BarrierSpec(f'tumor/t{index}', ConstraintKind.TUMOR, tuple(center),
+                                 0.01 - clearance))
+    specs.append(BarrierSpec('depth/t0', ConstraintKind.DEPTH, specs[0].center,
+                             0.01 + clearance))
+    values, gradients = SafeSet(specs).evaluate(position)
+    active = np.ones(4, dtype=bool)
+    for desired in ([-3e-3, 1e-3, 2e-3], [2e-3, -1e-3, -4e-3], [0.0, 0.0, -1e-2]):
+        desired = np.array(desired)
+        result = make_filter(4, 2.0).filter(desired, values, gradients, active)
+        reference = brute_force_qp(desired, values, gradients, active, 2.0)
+        assert reference is not None
+        assert result.status in (FilterStatus.NOMINAL, FilterStatus.ACTIVE)
+        assert np.max(np.abs(result.safe_velocity - reference)) <= MATCH_TOLERANCE
+        assert np.all(active_slack(result.safe_velocity, values, gradients, active, 2.0)
+                      >= -CONSTRAINT_TOLERANCE)
+
+
+def test_single_constraint_by_hand():
+    # h = 1 mm, gradient +x, alpha = 2: v_x >= -2 mm/s.
+    result = make_filter(1, 2.0).filter(
+        [-5e-3, 1e-3, 0.0], [1e-3], [[1.0, 0.0, 0.0]], [True]
+    )
+    assert result.status is FilterStatus.ACTIVE
+    np.testing.assert_allclose(result.safe_velocity, [-2e-3, 1e-3, 0.0], rtol=0, atol=1e-18)
+    np.testing.assert_allclose(result.constraint_slack, [0.0], rtol=0, atol=1e-18)
+
+
+def test_no_active_constraints_is_nominal():
+    desired = np.array([1e-3, -2e-3, 3e-3])
+    result = make_filter(2, 1.0).filter(
+        desired, [-1.0, -1.0], [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], [False, False]
+    )
+    assert result.status is FilterStatus.NOMINAL
+    assert result.safe_velocity.tobytes() == desired.tobytes()
+    assert np.all(result.constraint_slack == math.inf)
+    result = CbfSafetyFilter(0, alpha=1.0).filter(desired, [], np.zeros((0, 3)), [])
+    assert result.status is FilterStatus.NOMINAL
+    assert result.safe_velocity.tobytes() == desired.tobytes()
+
+
+def test_inactive_rows_are_ignored():
+    # The second row would forbid everything, but it is not active.
+    values = [1e-3, -1.0]
+    gradients = [[1.0, 0.0, 0.0], [0.0, 0.0, 0.0]]
+    result = make_filter(2, 1.0).filter([-3e-3, 0.0, 0.0], values, gradients, [True, False])
+    assert result.status is FilterStatus.ACTIVE
+    np.testing.assert_allclose(result.safe_velocity, [-1e-3, 0.0, 0.0], rtol=0, atol=1e-18)
+    assert result.constraint_slack[1] == math.inf
+
+
+# --- invalid inputs ------------------------------------------------------------------------
+
+GOOD = (
+    np.array([-3e-3, 0.0, 1e-3]),
+    np.array([1e-3, 2e-3]),
+    np.array([[1.0, 0.0, 0.0], [0.0, 0.6, 0.8]]),
+    np.array([True, True]),
+)
+
+
+def with_input(index, replacement):
+    inputs = list(GOOD)
+    inputs[index] = replacement
+    return inputs
+
+
+def with_element(index, flat_position, value):
+    array = np.array(GOOD[index], dtype=float)
+    array.reshape(-1)[flat_position % array.size] = value
+    return with_input(index, array)
+
+
+INVALID_INPUTS = [
+    with_input(0, [0.0, 0.0]),
+    with_input(0, np.zeros((1, 3))),
+    with_input(0, 'fast'),
+    with_input(0, None),
+    with_input(0, [1e-3, 'a', 0.0]),
+    with_input(1, [1e-3]),
+    with_input(1, np.zeros((2, 1))),
+    with_input(1, 1e-3),
+    with_input(2, np.zeros((2, 2))),
+    with_input(2, np.zeros(6)),
+    with_input(2, np.zeros((3, 3))),
+    with_input(3, [True]),
+    with_input(3, np.array([1, 1])),
+    with_input(3, np.array([1.0, 0.0])),
+    with_input(3, None),
+    with_input(0, [1e20, 0.0, 0.0]),
+]
+
+
+@pytest.mark.parametrize('inputs', INVALID_INPUTS)
+def test_invalid_inputs_hold(inputs):
+    result = make_filter(2, 1.0).filter(*inputs)
+    assert result.status is FilterStatus.INVALID_INPUT
+    assert np.array_equal(result.safe_velocity, np.zeros(3))
+    assert result.constraint_slack.shape == (2,)
+    assert result.solve_time_s == 0.0
+
+
+@settings(max_examples=EXAMPLES, deadline=None)
+@given(
+    index=st.integers(0, 2),
+    flat_position=st.integers(0, 5),
+    value=st.sampled_from([math.nan, math.inf, -math.inf]),
+)
+def test_non_finite_inputs_hold(index, flat_position, value):
+    result = make_filter(2, 1.0).filter(*with_element(index, flat_position, value))
+    assert result.status is FilterStatus.INVALID_INPUT
+    assert np.array_equal(result.safe_velocity, np.zeros(3))
+    assert np.all(np.isnan(result.constraint_slack))
+
+
+def test_non_finite_inputs_in_inactive_rows_hold_too():
+    inputs = with_element(1, 1, math.nan)
+    inputs[3] = np.array([True, False])
+    assert make_filter(2, 1.0).filter(*inputs).status is FilterStatus.INVALID_INPUT
+
+
+def test_filter_recovers_after_invalid_and_infeasible_calls():
+    safe_filter = make_filter(2, 1.0)
+    expected = safe_filter.filter(*GOOD)
+    safe_filter.filter(*with_element(0, 0, math.nan))
+    opposite = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
+    held = safe_filter.filter(GOOD[0], [-1e-3, -1e-3], opposite, GOOD[3])
+    assert held.status in HOLDS
+    again = safe_filter.filter(*GOOD)
+    assert again.status is expected.status is FilterStatus.ACTIVE
+    np.testing.assert_allclose(again.safe_velocity, expected.safe_velocity, rtol=0, atol=1e-18)
+
+
+# --- safety nets ---------------------------------------------------------------------------
+
+
+def test_failed_check_holds(monkeypatch):
+    safe_filter = make_filter(2, 1.0)
+    monkeypatch.setattr(safe_filter, '_solve', lambda *args: np.array([-1.0, 0.0, 0.0]))
+    result = safe_filter.filter(*GOOD)
+    assert result.status is FilterStatus.HOLD_CHECK_FAILED
+    assert np.array_equal(result.safe_velocity, np.zeros(3))
+    monkeypatch.setattr(safe_filter, '_solve', lambda *args: np.array([math.nan, 0.0, 0.0]))
+    result = safe_filter.filter(*GOOD)
+    assert result.status is FilterStatus.HOLD_CHECK_FAILED
+    assert np.array_equal(result.safe_velocity, np.zeros(3))
+
+
+def test_solver_exception_holds(monkeypatch):
+    safe_filter = make_filter(2, 1.0)
+
+    def broken_update(**kwargs):
+        raise ValueError('bad data')
+
+    monkeypatch.setattr(safe_filter._solver, 'update', broken_update)
+    result = safe_filter.filter(*GOOD)
+    assert result.status is FilterStatus.HOLD_INFEASIBLE
+    assert np.array_equal(result.safe_velocity, np.zeros(3))
+
+
+def test_nothing_is_printed(capfd):
+    rng = np.random.default_rng(3)
+    safe_filter = make_filter(3, 1.0)
+    for _ in range(50):
+        gradients = rng.normal(size=(3, 3))
+        gradients /= np.linalg.norm(gradients, axis=1, keepdims=True)
+        safe_filter.filter(rng.normal(size=3) * 1e-2, rng.uniform(-1e-3, 1e-2, 3), gradients,
+                           np.ones(3, dtype=bool))
+    captured = capfd.readouterr()
+    assert captured.out == '' and captured.err == ''
+
+
+# --- determinism and configuration ---------------------------------------------------------
+
+
+def random_sequence(seed, size, length):
+    rng = np.random.default_rng(seed)
+    calls = []
+    for _ in range(length):
+        gradients = rng.normal(size=(size, 3))
+        gradients /= np.linalg.norm(gradients, axis=1, keepdims=True)
+        values = rng.uniform(-2e-3, 1e-2, size)  # some violated: includes infeasible calls
+        calls.append((rng.normal(size=3) * 5e-3, values, gradients, rng.random(size) < 0.9))
+    return calls
+
+
+@pytest.mark.parametrize('size', [1, 3, 5])
+def test_two_instances_are_bitwise_identical(size):
+    first, second = make_filter(size, 0.7), make_filter(size, 0.7)
+    statuses = set()
+    for call in random_sequence(size, size, 200):
+        a, b = first.filter(*call), second.filter(*call)
+        assert a.status is b.status
+        assert a.safe_velocity.tobytes() == b.safe_velocity.tobytes()
+        assert a.constraint_slack.tobytes() == b.constraint_slack.tobytes()
+        statuses.add(a.status)
+    assert FilterStatus.ACTIVE in statuses
+
+
+@pytest.mark.parametrize('bad', [0.0, -1.0, math.nan, math.inf, -math.inf, '1.0', None, True])
+def test_alpha_setter_validation(bad):
+    safe_filter = make_filter(1, 1.0)
+    with pytest.raises(ValueError, match='alpha') as error:
+        safe_filter.alpha = bad
+    assert repr(bad) in str(error.value)
+    assert safe_filter.alpha == 1.0
+    with pytest.raises(ValueError, match='alpha'):
+        CbfSafetyFilter(1, alpha=bad)
+
+
+def test_alpha_setter_changes_the_constraint():
+    safe_filter = make_filter(1, 1.0)
+    safe_filter.alpha = 3.0
+    assert safe_filter.alpha == 3.0
+    result = safe_filter.filter([-1e-2, 0.0, 0.0], [1e-3], [[1.0, 0.0, 0.0]], [True])
+    np.testing.assert_allclose(result.safe_velocity, [-3e-3, 0.0, 0.0], rtol=0, atol=1e-18)
+
+
+@pytest.mark.parametrize(
+    'kwargs, error',
+    [
+        (dict(num_constraints=-1), ValueError),
+        (dict(num_constraints=2.0), TypeError),
+        (dict(num_constraints=True), TypeError),
+        (dict(num_constraints='2'), TypeError),
+        (dict(velocity_scale=0.0), ValueError),
+        (dict(velocity_scale=math.nan), ValueError),
+        (dict(check_tolerance=-1e-9), ValueError),
+        (dict(check_tolerance=math.inf), ValueError),
+    ],
+)
+def test_constructor_validation(kwargs, error):
+    arguments = dict(num_constraints=2, alpha=1.0) | kwargs
+    with pytest.raises(error):
+        CbfSafetyFilter(arguments.pop('num_constraints'), **arguments)
