@@ -9,6 +9,7 @@ The EventsExecutor was ~5x faster per hop on these wheels, but only when driven 
 from __future__ import annotations
 
 import enum
+import sys
 
 from rclpy.context import Context
 from rclpy.executors import Executor, SingleThreadedExecutor
@@ -45,5 +46,21 @@ def make_executor(kind: ExecutorKind, *, context: Context | None = None) -> Exec
     if kind is ExecutorKind.EVENTS:
         from rclpy.experimental import EventsExecutor
 
-        return EventsExecutor(context=context)
+        # It calls faulthandler.enable() on sys.stderr, which fails where stderr is not a real
+        # file (pytest's capsys, Jupyter): give it the process's real stderr meanwhile.
+        if _has_fileno(sys.stderr):
+            return EventsExecutor(context=context)
+        replaced, sys.stderr = sys.stderr, sys.__stderr__
+        try:
+            return EventsExecutor(context=context)
+        finally:
+            sys.stderr = replaced
     return SingleThreadedExecutor(context=context)
+
+
+def _has_fileno(stream: object) -> bool:
+    try:
+        stream.fileno()
+    except (AttributeError, OSError, ValueError):
+        return False
+    return True

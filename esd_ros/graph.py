@@ -10,6 +10,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+import signal
+import threading
 import time
 from typing import Any
 
@@ -17,6 +19,7 @@ import rclpy
 from rclpy.context import Context
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.signals import SignalHandlerOptions
 
 from esd_ros.executors import ExecutorKind, make_executor
 from esd_ros.nodes.common import RunMode
@@ -89,11 +92,16 @@ class InProcessGraph:
         """
         self.options = options
         self.context = Context()
+        # rclpy's own SIGINT handler would only shut the context down (the run went on here);
+        # with it off, run() handles SIGINT/SIGTERM itself and closes the bag.
         rclpy.init(
-            args=['--ros-args', '--log-level', options.log_level], context=self.context
+            args=['--ros-args', '--log-level', options.log_level],
+            context=self.context,
+            signal_handler_options=SignalHandlerOptions.NO,
         )
         self.nodes: list[Node] = []
         self.executor = None
+        self._stop_requested = False
         try:
             self._create_nodes()
         except BaseException:
@@ -162,6 +170,8 @@ class InProcessGraph:
         """
         deadline = time.monotonic() + self.options.connect_timeout_s
         while not self.connected():
+            if self._stop_requested:
+                raise KeyboardInterrupt
             if time.monotonic() > deadline:
                 missing = {
                     topic: f'{self.plant.count_subscribers(topic)}/{count}'
@@ -182,6 +192,12 @@ class InProcessGraph:
         if self.options.mode is not RunMode.LOCKSTEP:
             raise GraphError('the in-process graph runs in lockstep mode')
         interrupted = False
+        previous_handlers: dict[int, object] = {}
+        if threading.current_thread() is threading.main_thread():
+            # SIGINT too: a shell starts background jobs with SIGINT ignored, and a launcher
+            # that stops us with SIGINT must still get a closed bag.
+            for signum in (signal.SIGINT, signal.SIGTERM):
+                previous_handlers[signum] = signal.signal(signum, self._on_stop_signal)
         wall_start = time.monotonic()
         wall_end = wall_start
         try:
@@ -191,6 +207,8 @@ class InProcessGraph:
             last_tick, last_progress = -1, time.monotonic()
             while not self.plant.finished:
                 self.executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
+                if self._stop_requested:
+                    raise KeyboardInterrupt
                 tick = self.plant.tick
                 if tick != last_tick:
                     last_tick, last_progress = tick, time.monotonic()
@@ -206,6 +224,8 @@ class InProcessGraph:
             wall_end = time.monotonic()
         finally:
             self.recorder.close()
+            for signum, handler in previous_handlers.items():
+                signal.signal(signum, handler)
         return GraphRunResult(
             bag=self.recorder.bag_path,
             ticks=self.plant.tick,
@@ -214,6 +234,15 @@ class InProcessGraph:
             message_counts=dict(self.recorder.message_counts),
             interrupted=interrupted,
         )
+
+    def request_stop(self) -> None:
+        """Stop the run after the current callback; the bag is closed with all received."""
+        self._stop_requested = True
+
+    def _on_stop_signal(self, signum: int, frame: object) -> None:
+        # Only a flag: raising inside a callback would go through the executor (and the
+        # EventsExecutor is known to crash when a callback raises).
+        self.request_stop()
 
     def _drain(self) -> None:
         """Spin until the recorder holds every message the final tick produced."""

@@ -20,6 +20,7 @@ from esd_ros.model.safe_set import BarrierSpec, ConstraintKind, SafeSet
 CONSTRAINT_TOLERANCE = 1e-9  # m/s, the filter's guarantee on every active constraint
 MATCH_TOLERANCE = 1e-9  # m/s, agreement with the brute-force reference
 REFERENCE_TOLERANCE = 1e-12  # m/s, feasibility / multiplier slack inside the reference
+RANK_TOLERANCE = 1e-9  # singular value below which a subset counts as dependent
 EXAMPLES = 300
 HOLDS = (FilterStatus.HOLD_INFEASIBLE, FilterStatus.HOLD_CHECK_FAILED)
 
@@ -39,7 +40,7 @@ def brute_force_qp(desired, values, gradients, active, alpha):
         for subset in itertools.combinations(rows, size):
             subset = list(subset)
             g = gradients[subset].reshape(size, 3)
-            if size and np.linalg.matrix_rank(g) < size:
+            if size and np.linalg.matrix_rank(g, tol=RANK_TOLERANCE) < size:
                 continue  # dependent rows: an independent subset gives the same point
             # [I  -G^T] [v  ]   [v_d]
             # [G   0  ] [lam] = [b  ]
@@ -48,7 +49,9 @@ def brute_force_qp(desired, values, gradients, active, alpha):
             kkt[:3, 3:] = -g.T
             kkt[3:, :3] = g
             rhs = np.concatenate([desired, bound[subset]])
-            solution = np.linalg.solve(kkt, rhs)
+            solution = np.linalg.lstsq(kkt, rhs, rcond=None)[0]
+            if np.max(np.abs(kkt @ solution - rhs)) > REFERENCE_TOLERANCE:
+                continue
             velocity, multipliers = solution[:3], solution[3:]
             if np.any(multipliers < -REFERENCE_TOLERANCE):
                 continue
@@ -164,8 +167,13 @@ def test_safe_desired_velocity_is_returned_unchanged(problem, desired, alpha):
         assert result.safe_velocity.tobytes() == desired.tobytes()
         assert result.safe_velocity is not desired
     else:
+        # Never passed through: either corrected to satisfy every constraint, or a zero hold.
         assert result.status is not FilterStatus.NOMINAL
-        assert not np.array_equal(result.safe_velocity, desired)
+        if result.status is FilterStatus.ACTIVE:
+            slack = active_slack(result.safe_velocity, values, gradients, active, alpha)
+            assert np.all(slack >= -CONSTRAINT_TOLERANCE)
+        else:
+            assert np.array_equal(result.safe_velocity, np.zeros(3))
 
 
 @settings(max_examples=EXAMPLES, deadline=None)
@@ -177,6 +185,7 @@ def test_safe_desired_velocity_is_returned_unchanged(problem, desired, alpha):
 )
 def test_velocity_scaled_into_the_safe_set_is_nominal(problem, heading, speed, alpha):
     _, _, values, gradients, active = problem
+    values = np.maximum(values, 0.0)  # margins touching the tip may round to h = -1e-18
     heading = unit(heading)
     rates = gradients @ heading  # every h >= 0 here, so a short enough step is safe
     approaching = rates < 0

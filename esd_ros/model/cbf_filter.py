@@ -51,8 +51,9 @@ OSQP_POLISHING = False
 # whose lower bound is active is <= 0; a row is also taken as active when its residual is tiny.
 DUAL_ACTIVE_THRESHOLD = 1e-6
 RESIDUAL_ACTIVE_THRESHOLD = 1e-6
-# Acceptance of the refined (exact) solution, relative to velocity_scale: multipliers and
-# constraint residuals may be this negative from rounding alone.
+# Acceptance of the refined (exact) solution, relative to the largest of velocity_scale and the
+# velocities involved: multipliers and constraint residuals may be this negative from rounding
+# alone (near-degenerate states can have answers 1e4 times the desired speed).
 REFINE_TOLERANCE = 1e-9
 # Largest set of seemingly tight rows whose subsets (of up to 3 rows) are tried one by one when
 # the direct refinement fails: 6 rows give at most 41 small solves, ~0.2 ms.
@@ -147,7 +148,6 @@ class CbfSafetyFilter:
         self.alpha = alpha
         self._scale = float(velocity_scale)
         self._check_tolerance = float(check_tolerance)
-        self._refine_tolerance = REFINE_TOLERANCE * self._scale
 
         m = self._m
         self._zero_velocity = np.zeros(SPACE_DIM)
@@ -395,7 +395,8 @@ class CbfSafetyFilter:
             except np.linalg.LinAlgError:
                 return None  # dependent rows: keep OSQP's answer
         velocity = desired + g.T @ multipliers
-        tolerance = self._refine_tolerance
+        magnitude = max(self._scale, np.abs(velocity).max(), np.abs(rhs).max())
+        tolerance = REFINE_TOLERANCE * magnitude
         slack = np.where(mask, gradients @ velocity - bound, np.inf)
         # NaN (from a nearly singular system) fails every comparison and is rejected.
         if not (
@@ -452,7 +453,7 @@ class CbfSafetyFilter:
             or values.shape != (m,)
             or gradients.shape != (m, SPACE_DIM)
             or mask.shape != (m,)
-            or mask.dtype != np.bool_
+            or (mask.dtype != np.bool_ and m > 0)  # [] is float64, and fine when m == 0
         ):
             return None
         # `abs(nan) <= limit` is false, so this rejects NaN and inf as well as absurd values
@@ -462,7 +463,7 @@ class CbfSafetyFilter:
             m > 0 and not (np.abs(values).max() <= limit and np.abs(gradients).max() <= limit)
         ):
             return None
-        return desired, values, gradients, mask
+        return desired, values, gradients, mask.astype(np.bool_, copy=False)
 
 
 def _is_real(value: Any) -> bool:

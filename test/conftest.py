@@ -1,0 +1,51 @@
+"""Test session setup: an isolated DDS domain, and cached in-process graph runs."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+# Every test session gets its own DDS domain on loopback only, so concurrent runs on the same
+# machine (other sessions, CI) never hear each other. Set before rclpy is imported anywhere.
+os.environ['ROS_DOMAIN_ID'] = os.environ.get('ESD_TEST_DOMAIN_ID', str(1 + os.getpid() % 100))
+os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+
+import pytest  # noqa: E402
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+
+
+class GraphRuns:
+    """Run each (scenario, alpha, duration) through the in-process graph once per session."""
+
+    def __init__(self, root: Path) -> None:
+        self._root = root
+        self._runs: dict[tuple, tuple] = {}
+
+    def get(self, scenario: str, *, alpha: float | None = None, duration: float | None = None,
+            tag: str = '') -> tuple:
+        """Return (bag path, GraphRunResult) of a lockstep run, running it the first time."""
+        key = (scenario, alpha, duration, tag)
+        if key not in self._runs:
+            from esd_ros.executors import ExecutorKind
+            from esd_ros.graph import GraphOptions, InProcessGraph
+            from esd_ros.model.scenario import resolve_scenario_path
+
+            bag = self._root / f'{scenario}-a{alpha}-d{duration}{tag}'
+            options = GraphOptions(
+                scenario=str(resolve_scenario_path(scenario)),
+                bag=bag,
+                executor=ExecutorKind.EVENTS,
+                alpha=alpha,
+                duration=duration,
+            )
+            with InProcessGraph(options) as graph:
+                result = graph.run()
+            self._runs[key] = (bag, result)
+        return self._runs[key]
+
+
+@pytest.fixture(scope='session')
+def graph_runs(tmp_path_factory: pytest.TempPathFactory) -> GraphRuns:
+    """Session cache of lockstep graph runs (each takes seconds; several tests read each)."""
+    return GraphRuns(tmp_path_factory.mktemp('graph_runs'))

@@ -1,0 +1,121 @@
+"""The `esd` command line: exit statuses, bad input before anything moves, Ctrl-C."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from esd_ros.cli import main as esd_main
+from esd_ros.verify import verify_bag
+
+FIRST_CHUNK_BYTES = 1 << 20  # the MCAP writer flushes its first chunk at ~1 MiB
+DEADLINE_S = 60.0
+
+
+def _write(path: Path, text: str) -> Path:
+    path.write_text(text, encoding='utf-8')
+    return path
+
+
+@pytest.mark.parametrize(
+    ('content', 'field'),
+    [
+        ('name: x\nstart: [0.0075, 0, 0.032]\nspeed: 0.002\n', 'tumors'),
+        ('name: x\nstart: [0, 0, 0.032]\nspeed: 0.002\ntumors:\n'
+         '  - {name: t, center: [0, 0, 0.032], margin: 0.003}\n', 'start'),
+        ('name: [unclosed\n', '<yaml>'),
+    ],
+)
+def test_sim_rejects_a_bad_scenario_before_anything_moves(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], content: str, field: str
+) -> None:
+    """Exit 2 naming the file and the field, and write no bag."""
+    scenario = _write(tmp_path / 'bad.yaml', content)
+    bag = tmp_path / 'bag'
+    assert esd_main(['sim', str(scenario), '--bag', str(bag)]) == 2
+    error = capsys.readouterr().err
+    assert str(scenario) in error
+    assert f': {field}' in error
+    assert not bag.exists()
+
+
+def test_sim_rejects_an_unreachable_start(tmp_path: Path,
+                                          capsys: pytest.CaptureFixture[str]) -> None:
+    """Exit 2 when the start is outside the endoscope's workspace."""
+    scenario = _write(tmp_path / 'far.yaml', (
+        'name: far\nstart: [0.5, 0, 0.032]\nspeed: 0.002\ntumors:\n'
+        '  - {name: t, center: [0, 0, 0.032], margin: 0.003}\n'
+    ))
+    assert esd_main(['sim', str(scenario), '--bag', str(tmp_path / 'bag')]) == 2
+    assert 'start' in capsys.readouterr().err
+    assert not (tmp_path / 'bag').exists()
+
+
+def test_sim_rejects_an_existing_bag(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Exit 2 when the bag directory exists already, leaving it untouched."""
+    bag = tmp_path / 'exists'
+    bag.mkdir()
+    assert esd_main(['sim', 'scenario1', '--bag', str(bag)]) == 2
+    assert 'exists already' in capsys.readouterr().err
+    assert list(bag.iterdir()) == []
+
+
+def test_sim_rejects_a_missing_scenario(tmp_path: Path,
+                                        capsys: pytest.CaptureFixture[str]) -> None:
+    """Exit 2 naming the bundled scenarios when the name is unknown."""
+    assert esd_main(['sim', 'scenario9', '--bag', str(tmp_path / 'bag')]) == 2
+    assert 'scenario1' in capsys.readouterr().err
+
+
+def test_sim_with_overrides_records_the_effective_scenario(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Run a short sim, print the verdict, and record --alpha/--duration in /scenario."""
+    bag = tmp_path / 'short'
+    status = esd_main(['sim', 'scenario2', '--duration', '0.5', '--alpha', '0.7',
+                       '--bag', str(bag)])
+    out = capsys.readouterr().out
+    assert status == 0
+    assert 'verdict: SAFE' in out
+    assert str(bag) in out
+    report = verify_bag(bag)
+    assert report.samples == 501
+    from esd_ros.bag_reader import read_run
+    from esd_ros.model.scenario import parse_scenario
+
+    recorded = parse_scenario(read_run(bag).scenario_text)
+    assert recorded.alpha == 0.7
+    assert recorded.duration == 0.5
+
+
+def test_sigint_to_esd_sim_leaves_a_whole_bag(tmp_path: Path) -> None:
+    """Close the bag (metadata + MCAP summary) when `esd sim` gets SIGINT mid-run."""
+    bag = tmp_path / 'interrupted'
+    process = subprocess.Popen(
+        [sys.executable, '-m', 'esd_ros.cli', 'sim', 'scenario3', '--bag', str(bag)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=dict(os.environ),
+    )
+    try:
+        deadline = time.monotonic() + DEADLINE_S
+        mcap = bag / 'interrupted.mcap'
+        while not (mcap.exists() and mcap.stat().st_size > FIRST_CHUNK_BYTES):
+            assert process.poll() is None, process.communicate()
+            assert time.monotonic() < deadline, 'the run did not start writing'
+            time.sleep(0.05)
+        process.send_signal(signal.SIGINT)
+        out, err = process.communicate(timeout=DEADLINE_S)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    assert process.returncode == 130, err
+    assert 'interrupted' in out
+    assert (bag / 'metadata.yaml').is_file()
+    report = verify_bag(bag)
+    assert report.safe
+    assert report.samples > 100

@@ -1,0 +1,133 @@
+"""Integration: all five nodes in one process, lockstep, for each paper scenario."""
+
+from __future__ import annotations
+
+from collections import defaultdict
+
+import numpy as np
+import pytest
+
+from esd_ros.bag_reader import iter_messages
+from esd_ros.model.robot import JOINT_NAMES, EndoscopeRobot
+from esd_ros.model.scenario import load_scenario
+from esd_ros.model.sim import SimConfig, simulate
+from esd_ros.topics import (
+    DIAGNOSTICS,
+    EE_POSE,
+    JOINT_STATES,
+    LATCHED_TOPICS,
+    PER_TICK_TOPICS,
+    RECORDED_TOPICS,
+)
+from esd_ros.verify import verify_bag
+
+SCENARIOS = ('scenario1', 'scenario2', 'scenario3', 'scenario4')
+MIN_SWEPT_DEGREES = 340.0
+MAX_MEDIAN_CLEARANCE_M = 1.5e-3
+SAFETY_TOLERANCE_M = 1e-6
+EQUIVALENCE_TOLERANCE_M = 1e-9
+
+
+def _stamp_ns(header) -> int:
+    return header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
+
+
+@pytest.mark.parametrize('scenario', SCENARIOS)
+def test_scenario_is_safe_and_really_cut(graph_runs, scenario: str) -> None:
+    """Keep every h >= -1e-6 m while sweeping >= 340 deg around the target close to its margin."""
+    bag, result = graph_runs.get(scenario)
+    assert not result.interrupted
+    report = verify_bag(bag)
+    assert report.safe, report
+    for constraint in report.constraints:
+        assert constraint.min_value is not None
+        assert constraint.min_value >= -SAFETY_TOLERANCE_M, constraint
+    assert report.cuts, 'every paper scenario removes a tumor'
+    for cut in report.cuts:
+        assert cut.swept_degrees >= MIN_SWEPT_DEGREES, cut
+        assert cut.median_clearance <= MAX_MEDIAN_CLEARANCE_M, cut
+
+
+@pytest.mark.parametrize('scenario', SCENARIOS)
+def test_every_tick_recorded_once_and_pose_is_fk(graph_runs, scenario: str) -> None:
+    """Record one /ee_pose per plant tick, equal to FK(/joint_states) of the same stamp."""
+    bag, result = graph_runs.get(scenario)
+    robot = EndoscopeRobot()
+    poses: dict[int, np.ndarray] = {}
+    joints: dict[int, np.ndarray] = {}
+    pose_count = 0
+    for topic, _, message in iter_messages(bag, {EE_POSE, JOINT_STATES}):
+        stamp = _stamp_ns(message.header)
+        if topic == EE_POSE:
+            pose_count += 1
+            point = message.pose.position
+            poses[stamp] = np.array([point.x, point.y, point.z])
+        else:
+            assert list(message.name) == list(JOINT_NAMES)
+            joints[stamp] = np.asarray(message.position, dtype=float)
+    period_ns = 1_000_000
+    expected_stamps = [tick * period_ns for tick in range(result.ticks + 1)]
+    assert pose_count == result.ticks + 1
+    assert sorted(poses) == expected_stamps
+    assert sorted(joints) == expected_stamps
+    for stamp, position in poses.items():
+        np.testing.assert_array_equal(position, robot.forward_kinematics(joints[stamp]))
+
+
+@pytest.mark.parametrize('scenario', SCENARIOS)
+def test_recorder_lost_nothing(graph_runs, scenario: str) -> None:
+    """Hold every per-tick message, the latched topics and diagnostics in the bag."""
+    _, result = graph_runs.get(scenario)
+    counts = result.message_counts
+    assert set(counts) == {spec.name for spec in RECORDED_TOPICS}
+    for topic in PER_TICK_TOPICS:
+        assert counts[topic] == result.ticks + 1, topic
+    for topic in LATCHED_TOPICS:
+        assert counts[topic] == 1, topic
+    assert counts[DIAGNOSTICS] >= 5  # every node reports at t = 0 and then once per second
+
+
+@pytest.mark.parametrize('scenario', SCENARIOS)
+def test_node_graph_equals_pure_numpy_sim(graph_runs, scenario: str) -> None:
+    """Give the same tip trajectory through the node graph as through the pure-numpy loop."""
+    bag, _ = graph_runs.get(scenario)
+    recorded = sorted(
+        (_stamp_ns(message.header), message.pose.position)
+        for _, _, message in iter_messages(bag, {EE_POSE})
+    )
+    graph_positions = np.array([[p.x, p.y, p.z] for _, p in recorded])
+    trajectory = simulate(load_scenario(scenario), SimConfig())
+    assert graph_positions.shape == trajectory.tip_positions.shape
+    deviation = np.abs(graph_positions - trajectory.tip_positions).max()
+    assert deviation <= EQUIVALENCE_TOLERANCE_M
+
+
+def test_larger_alpha_is_less_conservative(graph_runs) -> None:
+    """Reproduce the paper: on scenario 1, alpha 0.2, 0.4, 1.0 give strictly decreasing min h."""
+    minima = []
+    for alpha in (0.2, 0.4, 1.0):
+        bag, _ = graph_runs.get('scenario1', alpha=alpha if alpha != 0.4 else None)
+        report = verify_bag(bag)
+        assert report.safe
+        minima.append(report.constraints[0].min_value)
+    assert all(value >= 0.0 for value in minima), minima
+    assert minima[0] > minima[1] > minima[2], minima
+
+
+def _contents(bag) -> dict[str, list]:
+    by_topic: dict[str, list] = defaultdict(list)
+    for topic, _, message in iter_messages(bag):
+        if topic != DIAGNOSTICS:  # diagnostics carry wall-clock solve times
+            by_topic[topic].append(repr(message))
+    return by_topic
+
+
+def test_two_runs_give_identical_messages(graph_runs) -> None:
+    """Record the same message contents, topic by topic, in two runs of the same inputs."""
+    first, _ = graph_runs.get('scenario3', duration=2.0, tag='-first')
+    second, _ = graph_runs.get('scenario3', duration=2.0, tag='-second')
+    first_contents = _contents(first)
+    second_contents = _contents(second)
+    assert set(first_contents) == set(second_contents)
+    for topic, messages in first_contents.items():
+        assert messages == second_contents[topic], topic
