@@ -33,3 +33,5 @@ recorder:
     bag: ''                     # output directory, required (must not exist)
     compression: none           # none or zstd (MCAP chunk compression)
     queue_depth: 1000           # messages per topic subscription queue
+    decimate_topics: ['']       # topics recorded at 1/decimation of their rate ('' = none)
+    decimation: 1               # keep every N-th message of decimate_topics

@@ -1,143 +1,16 @@
 """
 The `esd` command: what ros2 run / ros2 bag would do here, and the safety verdict.
 
-    esd sim [SCENARIO] [--mode lockstep] [--duration S] [--alpha A] [--bag DIR]
-    esd verify BAG [--json]
-
-Exit status: 0 safe, 1 unsafe, 2 bad input (scenario, arguments, bag path) or unreadable bag,
-3 the graph failed to run (did not connect or stalled).
+Each subcommand lives in its own module under :mod:`esd_ros.commands`. Exit statuses:
+0 safe, 1 unsafe, 2 bad input or unreadable bag, 3 the graph failed, 130 interrupted.
 """
 
 from __future__ import annotations
 
 import argparse
 from collections.abc import Sequence
-import datetime as dt
-import json
-from pathlib import Path
-import sys
 
-EXIT_SAFE = 0
-EXIT_UNSAFE = 1
-EXIT_BAD_INPUT = 2
-EXIT_RUN_FAILED = 3
-EXIT_INTERRUPTED = 130
-DEFAULT_SCENARIO = 'scenario3'
-DEFAULT_BAG_ROOT = Path('bags')
-
-
-def _error(message: str) -> None:
-    print(f'esd: error: {message}', file=sys.stderr)
-
-
-def default_bag_path(scenario_name: str, *, root: Path = DEFAULT_BAG_ROOT) -> Path:
-    """
-    Choose the default bag directory of a run.
-
-    :param scenario_name: the scenario's name.
-    :param root: where run bags go.
-    :return: ``bags/<scenario>-<UTC timestamp>`` (with a suffix if that exists already).
-    """
-    stamp = dt.datetime.now(dt.UTC).strftime('%Y%m%dT%H%M%SZ')
-    path = root / f'{scenario_name}-{stamp}'
-    suffix = 1
-    while path.exists():
-        suffix += 1
-        path = root / f'{scenario_name}-{stamp}-{suffix}'
-    return path
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(f'{text!r} is not a number') from err
-    if not value > 0.0 or value == float('inf'):
-        raise argparse.ArgumentTypeError(f'must be a finite number > 0, got {text!r}')
-    return value
-
-
-def command_sim(args: argparse.Namespace) -> int:
-    """Run the whole node graph in one process, record the bag, print the verdict."""
-    from esd_ros.bag_writer import BagPathError, check_bag_path
-    from esd_ros.executors import ExecutorKind
-    from esd_ros.model.robot import EndoscopeRobot, UnreachableError
-    from esd_ros.model.scenario import ScenarioError, load_scenario, resolve_scenario_path
-    from esd_ros.nodes.common import RunMode
-
-    try:
-        scenario = load_scenario(args.scenario)
-        effective = scenario.with_overrides(alpha=args.alpha, duration=args.duration)
-    except ScenarioError as err:
-        _error(str(err))
-        return EXIT_BAD_INPUT
-    try:
-        EndoscopeRobot().inverse_kinematics(effective.start)
-    except UnreachableError as err:
-        _error(f'{scenario.source}: start: not reachable by the endoscope: {err}')
-        return EXIT_BAD_INPUT
-    bag = Path(args.bag) if args.bag else default_bag_path(effective.name)
-    try:
-        check_bag_path(bag)
-    except BagPathError as err:
-        _error(str(err))
-        return EXIT_BAD_INPUT
-    bag.parent.mkdir(parents=True, exist_ok=True)
-
-    from esd_ros.graph import GraphError, GraphOptions, InProcessGraph
-    from esd_ros.verify import BagReadError, format_report, verify_bag
-
-    options = GraphOptions(
-        scenario=str(resolve_scenario_path(args.scenario)),
-        bag=bag,
-        mode=RunMode.parse(args.mode),
-        executor=ExecutorKind.parse(args.executor),
-        rate_hz=args.rate,
-        duration=args.duration,
-        alpha=args.alpha,
-        log_level='info' if args.verbose else 'warn',
-    )
-    try:
-        with InProcessGraph(options) as graph:
-            result = graph.run()
-    except GraphError as err:
-        _error(f'the graph failed: {err} (bag so far: {bag})')
-        return EXIT_RUN_FAILED
-    try:
-        report = verify_bag(bag)
-    except BagReadError as err:
-        _error(str(err))
-        return EXIT_RUN_FAILED
-    print(
-        f'{effective.name}: {result.ticks} ticks, {result.sim_seconds:.3f} s simulated in '
-        f'{result.wall_seconds:.2f} s wall ({result.speed_factor:.2f} sim-s/wall-s, '
-        f'{options.executor.value} executor)'
-    )
-    print(format_report(report))
-    print(f'bag: {bag}')
-    if result.interrupted:
-        print('interrupted: the bag holds every message received until Ctrl-C')
-        return EXIT_INTERRUPTED
-    return report.exit_code
-
-
-def command_verify(args: argparse.Namespace) -> int:
-    """Verify a bag offline; print the table or one JSON object."""
-    from esd_ros.verify import BagReadError, format_report, verify_bag
-
-    try:
-        report = verify_bag(Path(args.bag))
-    except BagReadError as err:
-        if args.json:
-            print(json.dumps({'source': args.bag, 'error': str(err), 'verdict': 'UNREADABLE'}))
-        else:
-            _error(str(err))
-        return EXIT_BAD_INPUT
-    if args.json:
-        print(json.dumps(report.to_dict()))
-    else:
-        print(format_report(report))
-    return report.exit_code
+from esd_ros.commands import register_all
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -146,40 +19,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog='esd',
         description='CBF safety-critical control for robotic ESD: run, record and verify.',
     )
-    commands = parser.add_subparsers(dest='command', required=True, metavar='COMMAND')
-
-    sim = commands.add_parser(
-        'sim', help='run the whole node graph in one process, record the bag, print the verdict',
-        description='Run planner, safety_filter, velocity_controller, endoscope_plant and '
-        'recorder in one process, record every topic to MCAP, verify the bag. '
-        'Exit 0 safe, 1 unsafe, 2 bad input, 3 the graph failed.',
-    )
-    sim.add_argument('scenario', nargs='?', default=DEFAULT_SCENARIO,
-                     help='scenario file or bundled name (scenario1..scenario4; default '
-                     f'{DEFAULT_SCENARIO})')
-    sim.add_argument('--mode', choices=['lockstep'], default='lockstep',
-                     help='lockstep: simulated time, as fast as the graph runs (default)')
-    sim.add_argument('--duration', type=_positive_float, default=None,
-                     help="run length in s (default: the scenario's, or path time + 2 s)")
-    sim.add_argument('--alpha', type=_positive_float, default=None,
-                     help="CBF gain in 1/s (default: the scenario's)")
-    sim.add_argument('--bag', default=None,
-                     help='output bag directory (default: bags/<scenario>-<UTC timestamp>)')
-    sim.add_argument('--rate', type=_positive_float, default=1000.0,
-                     help='plant rate in Hz (default 1000)')
-    sim.add_argument('--executor', choices=['events', 'single'], default='events',
-                     help='rclpy executor (default events, driven by spin_once)')
-    sim.add_argument('--verbose', action='store_true', help="show the nodes' info logs")
-    sim.set_defaults(handler=command_sim)
-
-    verify = commands.add_parser(
-        'verify', help='verify h(x) >= 0 from a bag alone',
-        description='Offline verification from the bag alone (scenario from /scenario). '
-        'Exit 0 safe, 1 unsafe, 2 unreadable.',
-    )
-    verify.add_argument('bag', help='rosbag2 MCAP directory')
-    verify.add_argument('--json', action='store_true', help='print one JSON object')
-    verify.set_defaults(handler=command_verify)
+    register_all(parser.add_subparsers(dest='command', required=True, metavar='COMMAND'))
     return parser
 
 

@@ -249,7 +249,7 @@ class InProcessGraph:
         per_tick = self.plant.tick + 1
         expected = {topic: per_tick for topic in PER_TICK_TOPICS}
         expected.update({topic: 1 for topic in LATCHED_TOPICS})
-        counts = self.recorder.message_counts
+        counts = self.recorder.received_counts
         deadline = time.monotonic() + self.options.stall_timeout_s
         while any(counts.get(topic, count) < count for topic, count in expected.items()):
             if time.monotonic() > deadline:

@@ -16,15 +16,13 @@ from typing import Any
 import numpy as np
 
 from esd_ros.bag_reader import BagReadError, read_run
+from esd_ros.exit_codes import EXIT_SAFE, EXIT_UNSAFE
 from esd_ros.model.planner import CutPlanner, circle_basis, marking_plane_normal
 from esd_ros.model.safe_set import SafeSet, activation_mask_over_time
 from esd_ros.model.scenario import Scenario, ScenarioError, parse_scenario
 from esd_ros.topics import EE_POSE, SCENARIO
 
 SAFETY_TOLERANCE_M = 1e-6  # a sample with h < -1e-6 m is a violation
-EXIT_SAFE = 0
-EXIT_UNSAFE = 1
-EXIT_UNREADABLE = 2
 
 
 @dataclass(frozen=True)
@@ -222,9 +220,6 @@ __all__ = [
     'BagReadError',
     'ConstraintReport',
     'CutReport',
-    'EXIT_SAFE',
-    'EXIT_UNREADABLE',
-    'EXIT_UNSAFE',
     'VerificationReport',
     'format_report',
     'verify_bag',

@@ -189,7 +189,8 @@ def test_velocity_scaled_into_the_safe_set_is_nominal(problem, heading, speed, a
     heading = unit(heading)
     rates = gradients @ heading  # every h >= 0 here, so a short enough step is safe
     approaching = rates < 0
-    limit = np.min(alpha * values[approaching] / -rates[approaching], initial=math.inf)
+    with np.errstate(over='ignore'):  # a denormal rate gives an infinite (harmless) limit
+        limit = np.min(alpha * values[approaching] / -rates[approaching], initial=math.inf)
     desired = heading * min(speed, 0.5 * limit)
     result = make_filter(len(values), alpha).filter(desired, values, gradients, active)
     assert result.status is FilterStatus.NOMINAL
@@ -409,6 +410,20 @@ def test_solver_exception_holds(monkeypatch):
     result = safe_filter.filter(*GOOD)
     assert result.status is FilterStatus.HOLD_INFEASIBLE
     assert np.array_equal(result.safe_velocity, np.zeros(3))
+
+
+def test_out_of_range_scaled_bounds_hold_without_a_stale_answer(capfd):
+    # alpha * |h| / velocity_scale = 1e31 exceeds OSQP's infinity (1e30): OSQP would reject the
+    # update with a printed error and keep solving the previous problem.
+    safe_filter = CbfSafetyFilter(1, alpha=1.0)
+    first = safe_filter.filter([-5e-3, 0.0, 0.0], [1e-3], [[1.0, 0.0, 0.0]], [True])
+    assert first.status is FilterStatus.ACTIVE
+    safe_filter.alpha = 1e31
+    result = safe_filter.filter([-5e-3, 0.0, 0.0], [-1e-3], [[1.0, 0.0, 0.0]], [True])
+    assert result.status is FilterStatus.HOLD_INFEASIBLE
+    assert np.array_equal(result.safe_velocity, np.zeros(3))
+    captured = capfd.readouterr()
+    assert captured.out == '' and captured.err == ''
 
 
 def test_nothing_is_printed(capfd):

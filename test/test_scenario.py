@@ -259,6 +259,23 @@ def test_malformed_file_is_rejected_naming_file_and_field(tmp_path, text, field)
     assert error.problem
 
 
+HUGE_INTEGER = '1' + '0' * 400  # a valid YAML int that no float can hold
+
+
+@pytest.mark.parametrize(('old', 'new', 'field'), [
+    ('speed: 0.002', f'speed: {HUGE_INTEGER}', 'speed'),
+    ('start: [0.01, 0.0, 0.03]', f'start: [{HUGE_INTEGER}, 0.0, 0.03]', 'start[0]'),
+], ids=['speed', 'start'])
+def test_integer_too_large_for_a_float_is_rejected(tmp_path, old, new, field):
+    """Reject an integer beyond float range with a ScenarioError, not an OverflowError."""
+    path = tmp_path / 'huge.yaml'
+    path.write_text(text_replaced(old, new), encoding='utf-8')
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(path)
+    assert info.value.field == field
+    assert str(path) in str(info.value)
+
+
 def test_duplicate_key_message_names_the_key(tmp_path):
     """Name the duplicated key and its line in the duplicate-key message."""
     path = tmp_path / 'dup.yaml'

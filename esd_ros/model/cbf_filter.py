@@ -5,9 +5,14 @@ Every control tick solves::
 
     v* = argmin ||v - v_d||^2   s.t.   grad h_i(x) . v >= -alpha h_i(x)   for every active i
 
-with OSQP, refines the answer to the exact solution of the active set OSQP found, and checks the
-result independently before it is returned. Whatever goes wrong, the output is a finite velocity:
-either one that satisfies every active constraint or zero (hold).
+with OSQP, refines the answer to the exact solution of the active set OSQP found (a KKT point,
+hence the unique optimum), and checks the result independently before it is returned. Whatever
+goes wrong, the output is a finite velocity: either one that satisfies every active constraint or
+zero (hold).
+
+OSQP runs in the scaled variable ``z = v / velocity_scale``, cold-started, without polishing. When
+it stops unconverged (iteration limit, typical of degenerate corners where several h ~ 0), its
+iterate is still used to guess the active set, but only a certified refinement is returned.
 
 Nothing here depends on ROS.
 """
@@ -40,8 +45,10 @@ OSQP_MAX_ITER = 1000
 # Cold start every tick: after a constraint switch or an infeasible tick the previous iterate is
 # a poor (or divergent) start; measured, cold starts need no more iterations than warm ones.
 OSQP_WARM_STARTING = False
-# Fixed iteration-based rho adaptation: the default is already iteration based in OSQP 1.1.3;
-# naming it here guards against a time-based default, which would make results depend on timing.
+# Rho adaptation every fixed number of iterations (OSQP_ADAPTIVE_RHO_UPDATE_ITERATIONS = 1, not
+# exported by the Python bindings). It is the 1.1.3 default, but OSQP also offers a time-based
+# mode (0.6 used it by default), which would make the output depend on CPU load.
+OSQP_ADAPTIVE_RHO_ITERATIONS = 1
 OSQP_ADAPTIVE_RHO_INTERVAL = 25
 # Polishing off: in OSQP 1.1.3 it prints 'Polishing not needed' to stdout even with
 # verbose=False, and the exact refinement below does its job better anyway.
@@ -54,7 +61,7 @@ RESIDUAL_ACTIVE_THRESHOLD = 1e-6
 # Acceptance of the refined (exact) solution, relative to the largest of velocity_scale and the
 # velocities involved: multipliers and constraint residuals may be this negative from rounding
 # alone (near-degenerate states can have answers 1e4 times the desired speed).
-REFINE_TOLERANCE = 1e-9
+REFINE_TOLERANCE = 1e-10
 # Largest set of seemingly tight rows whose subsets (of up to 3 rows) are tried one by one when
 # the direct refinement fails: 6 rows give at most 41 small solves, ~0.2 ms.
 MAX_ENUMERATED_ROWS = 6
@@ -152,7 +159,6 @@ class CbfSafetyFilter:
         m = self._m
         self._zero_velocity = np.zeros(SPACE_DIM)
         self._nan_slack = np.full(m, np.nan)
-        self._inactive_slack = np.full(m, np.inf)
         # Work buffers, reused every call.
         self._q = np.zeros(SPACE_DIM)
         self._lower = np.empty(m)
@@ -160,6 +166,7 @@ class CbfSafetyFilter:
         # Column-major (CSC) view of the data: _ax_by_column[j, i] is A[i, j].
         self._ax_by_column = self._ax.reshape(SPACE_DIM, m)
         self._solver: osqp.OSQP | None = None
+        self._infinity = math.inf
         if m > 0:
             self._solver = self._setup_solver(m)
 
@@ -256,7 +263,7 @@ class CbfSafetyFilter:
             (np.ones(SPACE_DIM * m), row_indices, column_starts), shape=(m, SPACE_DIM)
         )
         solver = osqp.OSQP()
-        infinity = solver.constant('OSQP_INFTY')
+        infinity = solver.constant('OSQP_INFTY')  # bounds at or beyond it mean "no bound"
         self._infinity = infinity
         solver.setup(
             cost,
@@ -270,6 +277,7 @@ class CbfSafetyFilter:
             max_iter=OSQP_MAX_ITER,
             warm_starting=OSQP_WARM_STARTING,
             polishing=OSQP_POLISHING,
+            adaptive_rho=OSQP_ADAPTIVE_RHO_ITERATIONS,
             adaptive_rho_interval=OSQP_ADAPTIVE_RHO_INTERVAL,
         )
         return solver
@@ -296,6 +304,12 @@ class CbfSafetyFilter:
         self._lower[~mask] = -self._infinity
         np.copyto(self._ax_by_column, gradients.T)
         self._ax_by_column[:, ~mask] = 0.0
+        # OSQP 1.1.3 answers an out-of-range update (a bound beyond its infinity, e.g. from an
+        # absurd alpha / velocity_scale) by printing an error and silently keeping the previous
+        # data: the solve would then answer the previous tick's problem. Never hand it such data.
+        infinity = self._infinity
+        if not (np.abs(self._q).max() < infinity and np.abs(self._lower[mask]).max() < infinity):
+            return None
         try:
             solver.update(q=self._q, l=self._lower, Ax=self._ax)
             result = solver.solve(raise_error=False)

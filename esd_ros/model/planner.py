@@ -212,9 +212,8 @@ class ReferencePath:
         """
         if not self._segments or time >= self._total_time:
             return self._end.copy(), self._zero.copy()
-        if time <= 0.0:
-            start, unit, _ = self._segments[0]
-            return start.copy(), unit * self._speed
+        if time < 0.0:
+            return self._segments[0][0].copy(), self._zero.copy()
         index = bisect_right(self._segment_starts, time) - 1
         start, unit, t_start = self._segments[index]
         velocity = unit * self._speed

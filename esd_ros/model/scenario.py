@@ -283,11 +283,11 @@ def scenario_from_dict(data: Any, *, source: str = '<memory>') -> Scenario:
 
     for index, tumor in enumerate(tumors):
         distance = math.dist(start, tumor.center)
-        if distance <= tumor.margin:
+        if distance < tumor.margin:
             check.fail(
                 'start',
                 f'{list(start)} is inside the margin of tumor {tumor.name!r} (tumors[{index}]): '
-                f'distance {distance:.6g} m <= margin {tumor.margin:.6g} m; '
+                f'distance {distance:.6g} m < margin {tumor.margin:.6g} m; '
                 'the start must be safe',
             )
 
@@ -348,7 +348,11 @@ class _Checker:
     def number(self, value: Any, field: str) -> float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             self.fail(field, f'must be a number, got {_describe(value)}')
-        if not math.isfinite(value):
+        try:
+            finite = math.isfinite(value)
+        except OverflowError:  # an integer too large for a float
+            finite = False
+        if not finite:
             self.fail(field, f'must be finite, got {value!r}')
         return float(value)
 

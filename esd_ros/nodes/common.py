@@ -19,12 +19,11 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
 from esd_ros.executors import ExecutorKind, make_executor
+from esd_ros.exit_codes import EXIT_BAD_INPUT, EXIT_SAFE
 from esd_ros.messages import set_stamp
 from esd_ros.model.scenario import ScenarioError
 from esd_ros.topics import DIAGNOSTICS, topic_qos
 
-EXIT_OK = 0
-EXIT_BAD_INPUT = 2
 DEFAULT_SCENARIO = 'scenario3'
 DEFAULT_DIAGNOSTICS_PERIOD_S = 1.0
 MAX_GAIN = 1000.0    # 1/s, upper end of the gain parameter ranges
@@ -212,4 +211,4 @@ def run_node(
         if executor is not None:
             executor.shutdown()
         rclpy.try_shutdown()
-    return EXIT_OK
+    return EXIT_SAFE

@@ -41,7 +41,20 @@ class RecorderNode(Node):
             self, 'queue_depth', RECORDER_QUEUE_DEPTH,
             'Subscription queue depth (messages) per topic', low=1, high=100000, read_only=True,
         )
+        decimated = declare(
+            self, 'decimate_topics', [''],
+            'Topics of which only every `decimation`-th message is recorded (small bags)',
+            array_of=str, read_only=True,
+        )
+        self._decimation = declare(
+            self, 'decimation', 1, 'Record every N-th message of `decimate_topics`',
+            low=1, high=1000000, read_only=True,
+        )
         specs = {spec.name: spec for spec in RECORDED_TOPICS}
+        decimated = [topic for topic in decimated if topic]
+        unknown_decimated = [topic for topic in decimated if topic not in topics]
+        if unknown_decimated:
+            raise ValueError(f'recorder: decimate_topics {unknown_decimated} are not recorded')
         unknown = [topic for topic in topics if topic not in specs]
         if unknown:
             raise ValueError(
@@ -50,18 +63,27 @@ class RecorderNode(Node):
         self.bag_path = Path(bag)
         self._writer = BagWriter(self.bag_path, compression=compression)
         self.message_counts: dict[str, int] = {}
+        # Messages received per topic (the bag holds fewer where a topic is decimated).
+        self.received_counts: dict[str, int] = {}
         for topic in topics:
             spec = specs[topic]
             qos = topic_qos(topic, depth=queue_depth)
             connection = self._writer.add_topic(topic, spec.type_name, qos)
             self.message_counts[topic] = 0
+            self.received_counts[topic] = 0
+            every = self._decimation if topic in decimated else 1
             self.create_subscription(
-                spec.message_class, topic, self._make_callback(topic, connection), qos, raw=True
+                spec.message_class, topic, self._make_callback(topic, connection, every), qos,
+                raw=True,
             )
         self.get_logger().info(f'recording {len(topics)} topics to {self.bag_path}')
 
-    def _make_callback(self, topic: str, connection: object):  # noqa: ANN202 - a closure
+    def _make_callback(self, topic: str, connection: object, every: int):  # noqa: ANN202
         def on_message(serialized: bytes) -> None:
+            received = self.received_counts[topic]
+            self.received_counts[topic] = received + 1
+            if received % every:
+                return
             self._writer.write(connection, self.get_clock().now().nanoseconds, serialized)
             self.message_counts[topic] += 1
 
@@ -69,8 +91,8 @@ class RecorderNode(Node):
 
     @property
     def total_messages(self) -> int:
-        """:return: messages written so far, all topics."""
-        return sum(self.message_counts.values())
+        """:return: messages received so far, all topics."""
+        return sum(self.received_counts.values())
 
     def close(self) -> None:
         """Finish the bag (summary and metadata); idempotent."""
