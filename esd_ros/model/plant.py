@@ -13,6 +13,7 @@ import math
 
 import numpy as np
 
+from esd_ros.model.disturbance import Disturbance
 from esd_ros.model.robot import EndoscopeRobot
 from esd_ros.model.timebase import seconds
 
@@ -39,10 +40,10 @@ class PlantState:
 
     tick: int
     time_ns: int
-    joint_positions: np.ndarray      # [m, rad, rad]
-    joint_velocities: np.ndarray     # [m/s, rad/s, rad/s]
-    applied_effort: np.ndarray       # [N, N m, N m], applied over the tick that led here
-    tip_position: np.ndarray         # m, FK(q)
+    joint_positions: np.ndarray      # [m, rad, rad], as measured (with any sensor noise)
+    joint_velocities: np.ndarray     # [m/s, rad/s, rad/s], as measured
+    applied_effort: np.ndarray       # [N, N m, N m] the joints felt over the tick that led here
+    tip_position: np.ndarray         # m, FK(q) of the true q (an external tracker's view)
     tip_quaternion: tuple[float, float, float, float]  # (x, y, z, w)
     tip_velocity: np.ndarray         # m/s, J(q) q'
     tip_angular_velocity: np.ndarray  # rad/s
@@ -58,6 +59,7 @@ class EndoscopePlant:
         period_ns: int,
         *,
         joint_velocities: Sequence[float] = (0.0, 0.0, 0.0),
+        disturbance: Disturbance | None = None,
     ) -> None:
         """
         Create the plant at a joint state.
@@ -66,6 +68,7 @@ class EndoscopePlant:
         :param joint_positions: initial q [m, rad, rad].
         :param period_ns: integration period (ns).
         :param joint_velocities: initial q' [m/s, rad/s, rad/s].
+        :param disturbance: external torque, hysteresis, delay and sensor noise (None: nominal).
         """
         if period_ns <= 0:
             raise ValueError(f'plant period must be > 0 ns, got {period_ns}')
@@ -79,10 +82,16 @@ class EndoscopePlant:
         self._tick = 0
         self._effort = np.zeros(JOINT_COUNT)
         self._state: PlantState | None = None
+        self._disturbance = disturbance
 
     @classmethod
     def at_tip_position(
-        cls, tip_position: Sequence[float], period_ns: int, robot: EndoscopeRobot | None = None
+        cls,
+        tip_position: Sequence[float],
+        period_ns: int,
+        robot: EndoscopeRobot | None = None,
+        *,
+        disturbance: Disturbance | None = None,
     ) -> EndoscopePlant:
         """
         Create a plant at rest with its tip at a given position (inverse kinematics).
@@ -90,11 +99,14 @@ class EndoscopePlant:
         :param tip_position: (x, y, z) in m.
         :param period_ns: integration period (ns).
         :param robot: the robot (default parameters if None).
+        :param disturbance: see :meth:`__init__`.
         :return: the plant.
         :raises UnreachableError: when the position is outside the workspace.
         """
         robot = robot or EndoscopeRobot()
-        return cls(robot, robot.inverse_kinematics(tip_position), period_ns)
+        return cls(
+            robot, robot.inverse_kinematics(tip_position), period_ns, disturbance=disturbance
+        )
 
     @property
     def robot(self) -> EndoscopeRobot:
@@ -121,11 +133,14 @@ class EndoscopePlant:
         """:return: the measured state at the current tick (computed once per tick)."""
         if self._state is None:
             q, qd = self._q, self._qd
+            measured_q, measured_qd = q, qd
+            if self._disturbance is not None:
+                measured_q, measured_qd = self._disturbance.measure(q, qd)
             self._state = PlantState(
                 tick=self._tick,
                 time_ns=self.time_ns,
-                joint_positions=q.copy(),
-                joint_velocities=qd.copy(),
+                joint_positions=measured_q.copy(),
+                joint_velocities=measured_qd.copy(),
                 applied_effort=self._effort.copy(),
                 tip_position=self._robot.forward_kinematics(q),
                 tip_quaternion=self._robot.tip_quaternion(q),
@@ -142,6 +157,8 @@ class EndoscopePlant:
         :return: the new state.
         """
         self._effort = np.array(effort, dtype=float)
+        if self._disturbance is not None:
+            self._effort = self._disturbance.applied_effort(self._effort, seconds(self.time_ns))
         self._q, self._qd = self._robot.step(self._q, self._qd, self._effort, self._dt)
         self._tick += 1
         self._state = None

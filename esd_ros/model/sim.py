@@ -21,6 +21,7 @@ from esd_ros.model.defaults import (
     DEFAULT_RATE_HZ,
     DEFAULT_VELOCITY_SCALE,
 )
+from esd_ros.model.disturbance import Disturbance, DisturbanceSpec
 from esd_ros.model.planner import DEFAULT_KP, CutPlanner
 from esd_ros.model.plant import EndoscopePlant
 from esd_ros.model.robot import EndoscopeRobot
@@ -38,6 +39,7 @@ class SimConfig:
     kd: Sequence[float] = DEFAULT_KD
     velocity_scale: float = DEFAULT_VELOCITY_SCALE
     check_tolerance: float = DEFAULT_CHECK_TOLERANCE
+    disturbance: DisturbanceSpec | None = None  # None: the nominal plant
 
 
 @dataclass(frozen=True)
@@ -97,7 +99,12 @@ def simulate(scenario: Scenario, config: SimConfig | None = None) -> SimTrajecto
     )
     controller = VelocityController(robot, config.kd)
     tick_period_ns = period_ns(config.rate_hz)
-    plant = EndoscopePlant.at_tip_position(scenario.start, tick_period_ns, robot)
+    disturbance = None
+    if config.disturbance is not None and not config.disturbance.is_zero:
+        disturbance = Disturbance(config.disturbance, seconds(tick_period_ns))
+    plant = EndoscopePlant.at_tip_position(
+        scenario.start, tick_period_ns, robot, disturbance=disturbance
+    )
     run_s = config.duration if config.duration is not None else planner.duration
     final_tick = tick_count(run_s, tick_period_ns)
 
