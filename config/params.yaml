@@ -35,3 +35,4 @@ recorder:
     queue_depth: 1000           # messages per topic subscription queue
     decimate_topics: ['']       # topics recorded at 1/decimation of their rate ('' = none)
     decimation: 1               # keep every N-th message of decimate_topics
+    flush_period: 0.25          # s (wall): the most a SIGKILL can lose of the recording

@@ -3,6 +3,12 @@ Writing rosbag2 MCAP directories (metadata.yaml + .mcap) with rosbags.
 
 Both rosbags and the `mcap` library read what this writes. The path is checked before the first
 message so an unusable path is a clear error before anything moves.
+
+Durability: rosbags keeps a chunk in memory until it reaches 1 MiB and writes the MCAP summary
+and metadata.yaml only at close. Here the pending chunk is also closed and flushed to the OS
+every ``flush_period_s`` (default 0.25 s of wall time) or at ``max_chunk_bytes``, whichever
+comes first, so a writer killed with SIGKILL loses at most that much: the MCAP is readable up to
+the last flushed chunk (see :mod:`esd_ros.bag_reader` for reading such a truncated bag).
 """
 
 from __future__ import annotations
@@ -11,6 +17,7 @@ import enum
 import os
 from pathlib import Path
 import threading
+import time
 
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosbags.interfaces import (
@@ -27,6 +34,8 @@ from rosbags.typesys import Stores, get_typestore
 
 BAG_FORMAT_VERSION = 9
 TYPESTORE = Stores.ROS2_KILTED
+DEFAULT_FLUSH_PERIOD_S = 0.25        # s of wall time: the bound on what a SIGKILL loses
+DEFAULT_MAX_CHUNK_BYTES = 256 * 1024  # uncompressed chunk size that forces a flush
 # rosbag2 writes an unset QoS duration as the largest representable time.
 _INFINITE_DURATION = QosTime(sec=9223372036, nsec=854775807)
 
@@ -101,14 +110,28 @@ def _rosbag_qos(profile: QoSProfile) -> Qos:
 class BagWriter:
     """A rosbag2 MCAP bag being written; thread-safe, closed exactly once."""
 
-    def __init__(self, path: Path, *, compression: Compression = Compression.NONE) -> None:
+    def __init__(
+        self,
+        path: Path,
+        *,
+        compression: Compression = Compression.NONE,
+        flush_period_s: float = DEFAULT_FLUSH_PERIOD_S,
+        max_chunk_bytes: int = DEFAULT_MAX_CHUNK_BYTES,
+    ) -> None:
         """
         Create the bag directory and open the writer.
 
         :param path: bag directory to create (must not exist).
         :param compression: MCAP chunk compression.
+        :param flush_period_s: close and flush the pending chunk at least this often (s, wall).
+        :param max_chunk_bytes: close and flush the pending chunk at this size (bytes).
         :raises BagPathError: when the path cannot be used.
         """
+        if not flush_period_s > 0.0 or max_chunk_bytes <= 0:
+            raise ValueError(
+                f'flush_period_s and max_chunk_bytes must be > 0, got {flush_period_s!r}, '
+                f'{max_chunk_bytes!r}'
+            )
         check_bag_path(path)
         self._path = path
         self._typestore = get_typestore(TYPESTORE)
@@ -118,6 +141,10 @@ class BagWriter:
         self._lock = threading.Lock()
         self._writer.open()
         self._closed = False
+        self._flush_period_s = flush_period_s
+        self._max_chunk_bytes = max_chunk_bytes
+        self._last_flush = time.monotonic()
+        self.flushes = 0
 
     @property
     def path(self) -> Path:
@@ -148,8 +175,37 @@ class BagWriter:
         :param serialized: the CDR bytes as received.
         """
         with self._lock:
-            if not self._closed:
-                self._writer.write(connection, time_ns, serialized)
+            if self._closed:
+                return
+            self._writer.write(connection, time_ns, serialized)
+            now = time.monotonic()
+            storage = self._writer.storage
+            if (
+                now - self._last_flush >= self._flush_period_s
+                or storage.chunk.bio.tell() >= self._max_chunk_bytes
+            ):
+                self._flush(storage, now)
+
+    def flush_if_due(self) -> None:
+        """Flush the pending chunk if the flush period has passed (call from a timer)."""
+        with self._lock:
+            now = time.monotonic()
+            if not self._closed and now - self._last_flush >= self._flush_period_s:
+                self._flush(self._writer.storage, now)
+
+    @property
+    def flush_period_s(self) -> float:
+        """:return: the longest time a written message stays unflushed (s, wall)."""
+        return self._flush_period_s
+
+    def _flush(self, storage: object, now: float) -> None:
+        # rosbags' MCAP storage exposes no flush; closing its pending chunk early is what its own
+        # 1 MiB rule does (rosbags is pinned to 0.11.x in setup.py for this).
+        if storage.chunk.bio.tell():
+            storage.close_chunk()
+            storage.bio.flush()
+            self.flushes += 1
+        self._last_flush = now
 
     def close(self) -> None:
         """Write the MCAP summary and metadata.yaml; later writes are ignored."""

@@ -133,3 +133,48 @@ def test_ctrl_c_closes_the_bag_with_everything_received(tmp_path: Path, monkeypa
         topic: n for topic, n in result.message_counts.items() if n
     }
     assert recorded[EE_POSE] >= 300
+
+
+def _recovered_messages(mcap_bytes: bytes) -> int:
+    """Count the messages a sequential reader recovers from an MCAP cut where it stands."""
+    from io import BytesIO
+
+    from mcap.exceptions import McapError
+    from mcap.records import Message
+    from mcap.stream_reader import StreamReader
+
+    count = 0
+    try:
+        for record in StreamReader(BytesIO(mcap_bytes), emit_chunks=False).records:
+            count += isinstance(record, Message)
+    except (McapError, EOFError, ValueError):
+        pass  # the cut: everything before it has been counted
+    return count
+
+
+def test_sigkill_loses_at_most_the_flush_period(tmp_path: Path, monkeypatch) -> None:
+    """Keep every message older than the flush period readable in the file, before any close."""
+    from esd_ros import bag_writer as bag_writer_module
+    from esd_ros.bag_writer import BagWriter
+
+    clock = {'now': 100.0}
+    monkeypatch.setattr(bag_writer_module.time, 'monotonic', lambda: clock['now'])
+    writer = BagWriter(tmp_path / 'bag', flush_period_s=0.25, max_chunk_bytes=1 << 30)
+    connection = writer.add_topic(SCENARIO, 'std_msgs/msg/String', topic_qos(SCENARIO))
+    from rclpy.serialization import serialize_message
+
+    payload = serialize_message(String(data='x' * 100))
+    mcap = tmp_path / 'bag' / 'bag.mcap'
+    for index in range(100):           # 100 messages over 1 s of (fake) wall time
+        writer.write(connection, index, payload)
+        clock['now'] += 0.01
+    # As a SIGKILL would leave it: no close, no summary, no metadata.yaml.
+    recovered = _recovered_messages(mcap.read_bytes())
+    assert not (tmp_path / 'bag' / 'metadata.yaml').exists()
+    assert writer.flushes >= 3
+    assert recovered >= 100 - 26       # at most 0.25 s (25 messages) + the one in flight
+    clock['now'] += 1.0
+    writer.flush_if_due()              # the recorder's timer, while nothing arrives
+    assert _recovered_messages(mcap.read_bytes()) == 100
+    writer.close()
+    assert (tmp_path / 'bag' / 'metadata.yaml').exists()

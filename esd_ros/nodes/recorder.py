@@ -11,9 +11,10 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 
-from esd_ros.bag_writer import BagWriter, Compression
+from esd_ros.bag_writer import DEFAULT_FLUSH_PERIOD_S, BagWriter, Compression
 from esd_ros.nodes.common import declare, run_node
 from esd_ros.topics import RECORDED_TOPICS, RECORDER, RECORDER_QUEUE_DEPTH, topic_qos
 
@@ -60,8 +61,20 @@ class RecorderNode(Node):
             raise ValueError(
                 f'recorder: unknown topics {unknown} (known: {", ".join(specs)})'
             )
+        flush_period = declare(
+            self, 'flush_period', DEFAULT_FLUSH_PERIOD_S,
+            'Longest wall time a received message stays unflushed: what a SIGKILL can lose',
+            unit='s', low=0.01, high=60.0, read_only=True,
+        )
         self.bag_path = Path(bag)
-        self._writer = BagWriter(self.bag_path, compression=compression)
+        self._writer = BagWriter(
+            self.bag_path, compression=compression, flush_period_s=flush_period
+        )
+        # Steady wall-clock timer: also flushes while no message arrives, and keeps working
+        # when the node is on (stopped) sim time.
+        self.create_timer(
+            flush_period, self._writer.flush_if_due, clock=Clock(clock_type=ClockType.STEADY_TIME)
+        )
         self.message_counts: dict[str, int] = {}
         # Messages received per topic (the bag holds fewer where a topic is decimated).
         self.received_counts: dict[str, int] = {}
