@@ -178,3 +178,43 @@ def test_sigkill_loses_at_most_the_flush_period(tmp_path: Path, monkeypatch) -> 
     assert _recovered_messages(mcap.read_bytes()) == 100
     writer.close()
     assert (tmp_path / 'bag' / 'metadata.yaml').exists()
+
+
+@pytest.mark.parametrize('signum', [signal.SIGINT, signal.SIGTERM])
+def test_recorder_process_closes_the_bag_on_signal(tmp_path: Path, context, signum) -> None:
+    """Write metadata and every received message when the recorder executable is stopped."""
+    import subprocess
+    import sys
+
+    bag = tmp_path / 'bag'
+    process = subprocess.Popen(
+        [sys.executable, '-m', 'esd_ros.nodes.recorder', '--ros-args', '-p', f'bag:={bag}',
+         '-p', f'topics:=[{EE_POSE}]'],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )
+    source = Node('source', context=context)
+    publisher = source.create_publisher(PoseStamped, EE_POSE, topic_qos(EE_POSE))
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(source)
+    try:
+        _spin_until(executor, lambda: publisher.get_subscription_count() > 0, 30.0)
+        message = PoseStamped()
+        for index in range(50):
+            fill_pose(message, index, (index * 1e-3, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
+            publisher.publish(message)
+        # Reliable delivery: wait until the recorder's flush has put them on disk.
+        deadline = time.monotonic() + DEADLINE_S
+        mcap = bag / 'bag.mcap'
+        while not (mcap.exists() and _recovered_messages(mcap.read_bytes()) >= 50):
+            assert time.monotonic() < deadline, 'recorder did not receive the messages'
+            executor.spin_once(timeout_sec=0.05)
+        process.send_signal(signum)
+        output, _ = process.communicate(timeout=DEADLINE_S)
+    finally:
+        if process.poll() is None:
+            process.kill()
+        executor.shutdown()
+        source.destroy_node()
+    assert process.returncode == 0, output
+    with AnyReader([bag]) as reader:
+        assert sum(conn.msgcount for conn in reader.connections) == 50
