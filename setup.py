@@ -59,6 +59,7 @@ setup(
         'rosbags>=0.11.9,<0.12',
         'mcap>=1.2,<2',
         'PyYAML>=6.0,<7',
+        'matplotlib>=3.7,<4',
     ]
     + ([] if USE_SYSTEM_ROS else ROS_WHEELS),
     extras_require={
@@ -67,6 +68,11 @@ setup(
             'hypothesis>=6.100',
             'pin>=3.0',
             'ruff>=0.6',
+            # test/test_wheel.py: build the wheel offline, and a colcon workspace build
+            'wheel>=0.40',
+            'colcon-core>=0.15',
+            'colcon-python-setup-py>=0.2.8',
+            'colcon-ros>=0.4',
         ],
     },
     zip_safe=True,

@@ -15,6 +15,9 @@ from importlib import import_module
 COMMAND_MODULES = (
     'sim',
     'verify',
+    'replay',
+    'plot',
+    'sweep',
 )
 
 

@@ -1,0 +1,199 @@
+"""`esd sweep`: lockstep runs of one scenario over several alphas, in parallel; table + figures."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+from pathlib import Path
+
+from esd_ros.commands.common import (
+    EXIT_BAD_INPUT,
+    EXIT_INTERRUPTED,
+    EXIT_RUN_FAILED,
+    EXIT_SAFE,
+    EXIT_UNSAFE,
+    error,
+    positive_float,
+)
+from esd_ros.commands.sim import default_bag_path
+
+DEFAULT_SWEEP_ROOT = Path('bags')
+TABLE_FILE = 'sweep.txt'
+JSON_FILE = 'sweep.json'
+OVERLAY_FILE = 'sweep.png'
+ALPHA_FIGURE_FILE = 'sweep-alpha.png'
+DIP_FIGURE_FILE = 'sweep-dip.png'
+# Recorded like `esd sim` but zstd-compressed: a sweep writes many full-rate bags.
+SWEEP_RECORDER_PARAMETERS = {'recorder': {'compression': 'zstd'}}
+
+
+def positive_int(text: str) -> int:
+    """
+    Parse an integer >= 1 (argparse type).
+
+    :param text: the argument.
+    :return: the number.
+    :raises argparse.ArgumentTypeError: naming the argument.
+    """
+    try:
+        value = int(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f'{text!r} is not an integer') from err
+    if value < 1:
+        raise argparse.ArgumentTypeError(f'must be >= 1, got {text!r}')
+    return value
+
+
+def bag_name(alpha: float) -> str:
+    """
+    Name the bag of one run.
+
+    :param alpha: the run's alpha (1/s).
+    :return: ``alpha-<alpha>``.
+    """
+    return f'alpha-{alpha:g}'
+
+
+def command_sweep(args: argparse.Namespace) -> int:
+    """Run the sweep, print the table, write the bags, the JSON and the figures."""
+    from esd_ros.model.planner import CutPlanner
+    from esd_ros.model.robot import EndoscopeRobot, UnreachableError
+    from esd_ros.model.scenario import ScenarioError, load_scenario, resolve_scenario_path
+    from esd_ros.model.timebase import period_ns, tick_count
+    from esd_ros.sweep import (
+        ProgressLine,
+        SweepJob,
+        build_table,
+        child_domain_id,
+        parent_domain_id,
+        run_sweep,
+        write_json,
+    )
+
+    alphas = list(dict.fromkeys(args.alpha))  # repeated values run once
+    try:
+        scenario = load_scenario(args.scenario)
+        for alpha in alphas:
+            scenario.with_overrides(alpha=alpha, duration=args.duration)
+        EndoscopeRobot().inverse_kinematics(scenario.start)
+    except ScenarioError as err:
+        error(str(err))
+        return EXIT_BAD_INPUT
+    except UnreachableError as err:
+        error(f'{scenario.source}: start: not reachable by the endoscope: {err}')
+        return EXIT_BAD_INPUT
+    out = Path(args.out) if args.out else default_bag_path(f'sweep-{scenario.name}',
+                                                           root=DEFAULT_SWEEP_ROOT)
+    if out.exists() and any(out.iterdir()):
+        error(f'{out}: the sweep directory exists and is not empty (choose another --out)')
+        return EXIT_BAD_INPUT
+    out.mkdir(parents=True, exist_ok=True)
+    figure_path = Path(args.output) if args.output else out / OVERLAY_FILE
+
+    scenario_file = str(resolve_scenario_path(args.scenario))
+    parent = parent_domain_id()
+    jobs = [
+        SweepJob(index=index, scenario=scenario_file, alpha=alpha,
+                 bag=str(out / bag_name(alpha)), duration=args.duration, rate_hz=args.rate,
+                 domain_id=child_domain_id(parent, index),
+                 node_parameters=SWEEP_RECORDER_PARAMETERS)
+        for index, alpha in enumerate(alphas)
+    ]
+    run_s = args.duration if args.duration is not None else CutPlanner(scenario).duration
+    ticks = tick_count(run_s, period_ns(args.rate)) + 1
+    processes = args.jobs or min(len(jobs), os.cpu_count() or 1)
+    progress = ProgressLine(f'sweep {scenario.name}', [ticks] * len(jobs))
+    try:
+        rows = run_sweep(jobs, processes=processes, progress=progress)
+    except KeyboardInterrupt:
+        progress.close()
+        error(f'interrupted: the bags so far are in {out}')
+        return EXIT_INTERRUPTED
+    progress.close()
+
+    table = build_table(rows)
+    print(f'{scenario.name}: {len(rows)} lockstep runs, {processes} at a time, '
+          f'{run_s:.3f} s each at {args.rate:g} Hz')
+    print(table)
+    (out / TABLE_FILE).write_text(table + '\n', encoding='utf-8')
+    write_json(rows, out / JSON_FILE, scenario=scenario.name)
+    figures_written = _write_figures(rows, figure_path, out, scenario.name)
+    print(f'bags, table and figures: {out}')
+    if any(row.error == 'interrupted' for row in rows):
+        return EXIT_INTERRUPTED
+    if not figures_written or any(row.error is not None for row in rows):
+        return EXIT_RUN_FAILED
+    return EXIT_SAFE if all(row.safe for row in rows) else EXIT_UNSAFE
+
+
+def _write_figures(rows: list, overlay: Path, directory: Path, scenario: str) -> bool:
+    """
+    Write the overlay of every completed run, the zoom on the dip and min h against alpha.
+
+    :param rows: the sweep's rows.
+    :param overlay: the overlay PNG.
+    :param directory: where the dip and min-h-against-alpha PNGs go.
+    :param scenario: the scenario's name.
+    :return: whether the figures were written.
+    """
+    from esd_ros.bag_reader import BagReadError
+    from esd_ros.plots import (
+        PlotError,
+        build_dip_figure,
+        build_figure,
+        read_series,
+        save_figure,
+    )
+    from esd_ros.sweep import build_alpha_figure
+
+    alpha_figure, dip_figure = directory / ALPHA_FIGURE_FILE, directory / DIP_FIGURE_FILE
+    done = sorted((row for row in rows if row.error is None), key=lambda row: row.alpha)
+    if not done:
+        return False
+    try:
+        runs = [read_series(row.bag) for row in done]
+        print(f'figure: {save_figure(build_figure(runs), overlay)}')
+        # The dip figure details the run that came closest to (or went past) the boundary.
+        lowest = min(range(len(done)), key=lambda i: math.inf if done[i].min_h is None
+                     else done[i].min_h)
+        dips = [runs[lowest]] + runs[:lowest] + runs[lowest + 1:]
+        print(f'figure: {save_figure(build_dip_figure(dips), dip_figure)}')
+        if len(done) > 1:
+            print(f'figure: {save_figure(build_alpha_figure(done, scenario), alpha_figure)}')
+    except (BagReadError, PlotError) as err:
+        error(str(err))
+        return False
+    return True
+
+
+def register(commands: argparse._SubParsersAction) -> None:
+    """
+    Add `esd sweep`.
+
+    :param commands: the `esd` sub-parsers.
+    """
+    sweep = commands.add_parser(
+        'sweep', help='lockstep runs over several alphas in parallel: table + overlay figure',
+        description='Run the node graph of one scenario in lockstep once per alpha, in '
+        'parallel processes (each its own DDS participant, discovery off), one bag each; print '
+        'the table (alpha, min h, swept degrees, clearance, tracking error, measured lambda, '
+        'verdict) and write the overlay figure. Exit 0 all safe, 1 some run unsafe, 2 bad '
+        'input, 3 a run failed, 130 interrupted.',
+    )
+    sweep.add_argument('scenario', help='scenario file or bundled name (scenario1..scenario4)')
+    sweep.add_argument('--alpha', type=positive_float, nargs='+', required=True,
+                       metavar='A', help='CBF gains to run (1/s)')
+    sweep.add_argument('--jobs', type=positive_int, default=None,
+                       help='runs at a time (default: min(runs, CPU count))')
+    sweep.add_argument('--duration', type=positive_float, default=None,
+                       help="run length in s (default: the scenario's)")
+    sweep.add_argument('--rate', type=positive_float, default=1000.0,
+                       help='plant rate in Hz (default 1000)')
+    sweep.add_argument('--out', default=None,
+                       help='directory for the bags, table and figures '
+                       '(default: bags/sweep-<scenario>-<UTC timestamp>)')
+    sweep.add_argument('-o', '--output', default=None,
+                       help=f'overlay figure PNG (default: OUT/{OVERLAY_FILE})')
+    sweep.set_defaults(handler=command_sweep)
+

@@ -1,0 +1,74 @@
+"""`esd plot`: the paper's figure from the committed reference bags."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from conftest import REPO_ROOT
+import pytest
+
+from esd_ros.cli import main as esd_main
+from esd_ros.plots import PlotError, build_figure, expected_axes_count, read_series
+
+REFERENCE = REPO_ROOT / 'bags' / 'reference'
+PNG_MAGIC = b'\x89PNG\r\n\x1a\n'
+
+
+@pytest.fixture(scope='module')
+def scenario4_run():  # noqa: ANN201 - a RunSeries
+    """Read the scenario 4 reference bag (three constraints, depth shell) once."""
+    return read_series(REFERENCE / 'scenario4')
+
+
+def test_plot_command_writes_a_png(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Exit 0 and a nonzero PNG at -o."""
+    output = tmp_path / 'figures' / 'scenario4.png'
+    assert esd_main(['plot', str(REFERENCE / 'scenario4'), '-o', str(output)]) == 0
+    data = output.read_bytes()
+    assert data[:8] == PNG_MAGIC and len(data) > 10_000
+    assert str(output) in capsys.readouterr().out
+
+
+def test_figure_has_the_papers_panels(scenario4_run) -> None:  # noqa: ANN001
+    """Top view, 3-D view, one h panel per constraint, three velocity components; mm units."""
+    figure = build_figure([scenario4_run])
+    axes = figure.get_axes()
+    assert scenario4_run.labels == ('tumor/target', 'tumor/preserved', 'depth/target')
+    assert len(axes) == expected_axes_count([scenario4_run]) == 2 + 3 + 3
+    assert [ax.name for ax in axes].count('3d') == 1
+    top = axes[0]
+    assert (top.get_xlabel(), top.get_ylabel()) == ('x (mm)', 'y (mm)')
+    legend = [text.get_text() for text in top.get_legend().get_texts()]
+    assert 'safe marking point' in legend and 'unsafe marking point' in legend
+    assert any(text.startswith('depth shell R = 4.5 mm') for text in legend)
+    h_axes = axes[2:5]
+    assert all(ax.get_ylabel() == 'h (mm)' for ax in h_axes)
+    assert 'depth/target' in h_axes[2].get_title()
+    velocity_axes = axes[5:]
+    assert all('(mm/s)' in ax.get_ylabel() for ax in velocity_axes)
+    assert velocity_axes[-1].get_xlabel() == 'time (s)'
+    # h drawn is h of the recorded tip: its minimum is the verifier's
+    assert scenario4_run.report.safe
+    assert scenario4_run.barrier.shape == (scenario4_run.report.samples, 3)
+
+
+def test_overlay_draws_one_path_per_bag(scenario4_run) -> None:  # noqa: ANN001
+    """Two runs of one scenario overlay: a tip-path legend entry each."""
+    figure = build_figure([scenario4_run, scenario4_run])
+    legend = [text.get_text() for text in figure.get_axes()[0].get_legend().get_texts()]
+    assert sum(text.startswith('alpha = 1.5 1/s') for text in legend) == 2
+
+
+def test_overlay_of_different_scenarios_is_refused(scenario4_run) -> None:  # noqa: ANN001
+    """Bags of different geometry cannot share the drawing of one scene."""
+    with pytest.raises(PlotError, match='different geometry'):
+        build_figure([scenario4_run, read_series(REFERENCE / 'scenario1')])
+
+
+def test_plot_of_a_missing_bag_exits_2(tmp_path: Path,
+                                       capsys: pytest.CaptureFixture[str]) -> None:
+    """Exit 2 naming the bag, and no figure."""
+    output = tmp_path / 'x.png'
+    assert esd_main(['plot', str(tmp_path / 'nothing'), '-o', str(output)]) == 2
+    assert 'nothing' in capsys.readouterr().err
+    assert not output.exists()
