@@ -14,6 +14,7 @@ from importlib import import_module
 # Order = order in `esd --help`.
 COMMAND_MODULES = (
     'sim',
+    'launch',
     'verify',
     'replay',
     'plot',

@@ -1,0 +1,1 @@
+"""rclpy node shells over esd_ros.model, one node per module."""
