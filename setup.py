@@ -45,7 +45,7 @@ setup(
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE_NAME]),
         (_share(), ['package.xml']),
-        (_share('config'), glob('config/*.yaml')),
+        (_share('config'), glob('config/*.yaml') + glob('config/*.json')),
         (_share('config', 'scenarios'), glob('config/scenarios/*.yaml')),
         (_share('urdf'), glob('urdf/*.urdf')),
         (_share('launch'), glob('launch/*.launch.py')),

@@ -1,31 +1,59 @@
 # esd_ros node parameters (ROS 2 parameter file: `--ros-args --params-file config/params.yaml`).
-# SI units throughout (REP 103). `esd sim` sets mode, use_sim_time and the scenario itself.
+# SI units throughout (REP 103). `esd sim` sets mode, use_sim_time, rate_hz and the scenario
+# itself. Every node runs `realtime` by default (fixed-rate timers on its clock, wall time);
+# lockstep is `-p mode:=lockstep -p use_sim_time:=true` on every node.
+#
+# realtime causal order of one period (phase = fraction of the period, on the clock's grid):
+# endoscope_plant 0.0 -> planner 0.25 -> safety_filter 0.5 -> velocity_controller 0.75 -> plant.
+# Runtime-settable (`ros2 param set`, checked by an on-set callback, used from the next tick):
+# planner kp, safety_filter alpha, velocity_controller kd, every diagnostics_period.
 planner:
   ros__parameters:
     scenario: scenario3         # file path or bundled name (scenario1..scenario4)
-    kp: 2.0                     # 1/s, position feedback of the desired velocity
+    kp: 2.0                     # 1/s, position feedback of the desired velocity (runtime)
+    mode: realtime              # realtime or lockstep
+    rate_hz: 1000.0             # Hz, realtime rate of the desired velocity
+    phase: 0.25                 # fraction of the period where the timer ticks
+    input_timeout: 0.05         # s, an older /ee_pose gives a zero desired velocity
+    trail_period: 0.1           # s between tip trail updates on /markers
+    trail_points: 600           # tip trail length on /markers
     diagnostics_period: 1.0     # s between /diagnostics reports
 
 safety_filter:
   ros__parameters:
     scenario: scenario3         # the filter loads its safe set from the file itself
-    # alpha: 0.4                # 1/s, CBF gain; default: the scenario's `alpha`
+    # alpha: 0.4                # 1/s, CBF gain (runtime); default: the scenario's `alpha`
     velocity_scale: 0.001       # m/s, unit the QP is solved in (OSQP tolerances relative to it)
     check_tolerance: 1.0e-9     # m/s, largest constraint violation accepted from the solver
+    solver: exact               # exact (closed-form active set, OSQP fallback) or osqp
+    issf_epsilon: 0.0           # s/m, robust ISSf term |grad h|^2/epsilon (0 = off)
+    disturbance_margin: 0.0     # m/s, bounded-disturbance margin |grad h| * delta (0 = off)
+    mode: realtime
+    rate_hz: 1000.0             # Hz, realtime rate of the QP
+    phase: 0.5
+    input_timeout: 0.05         # s, an older /ee_pose or /desired_twist: zero velocity
     diagnostics_period: 1.0     # s
 
 velocity_controller:
   ros__parameters:
-    kd: [0.2, 4.5e-5, 1.2e-5]   # N s/m (d1), N m s/rad (theta2), N m s/rad (theta3)
+    kd: [0.2, 4.5e-5, 1.2e-5]   # N s/m (d1), N m s/rad (theta2), N m s/rad (theta3) (runtime)
+    mode: realtime
+    rate_hz: 1000.0             # Hz, realtime rate of the effort commands
+    phase: 0.75
+    input_timeout: 0.05         # s, an older /safe_twist or /joint_states: zero effort
     diagnostics_period: 1.0     # s
 
 endoscope_plant:
   ros__parameters:
     scenario: scenario3         # the tip starts at the scenario's `start`
-    mode: realtime              # realtime (wall-clock timer) or lockstep (steps on each command)
+    mode: realtime              # realtime (timer) or lockstep (steps on each command)
     rate_hz: 1000.0             # Hz, integration and publication rate
-    duration: 0.0               # s, lockstep run length; 0 = the scenario's
-    autostart: true             # lockstep: start once the control loop is connected
+    phase: 0.0
+    input_timeout: 0.05         # s, an older /joint_command (receive time): zero effort
+    duration: 0.0               # s; 0 = lockstep: the scenario's, realtime: until stopped
+    autostart: true             # start once the loop (and the recorder) is connected
+    wait_for_recorder: true     # autostart: also wait for a recorder on the per-tick topics
+    wait_for_graph: true        # realtime: start once the loop is connected (false: at once)
     diagnostics_period: 1.0     # s
 
 recorder:
@@ -35,4 +63,3 @@ recorder:
     queue_depth: 1000           # messages per topic subscription queue
     decimate_topics: ['']       # topics recorded at 1/decimation of their rate ('' = none)
     decimation: 1               # keep every N-th message of decimate_topics
-    flush_period: 0.25          # s (wall): the most a SIGKILL can lose of the recording

@@ -1,13 +1,17 @@
 """
 The whole node graph in one process on one executor (what `esd sim` and the tests run).
 
-All five nodes share an explicit rclpy context. In lockstep the plant starts only when every
-subscription of the contract has matched, so the recorder sees tick 0; the run ends when the
-command of the final tick has reached the plant, then the recorder is drained and closed.
+All five nodes share an explicit rclpy context. The plant starts only when every subscription of
+the contract has matched, so the recorder sees tick 0. lockstep: the run ends when the command
+of the final tick has reached the plant. realtime: the nodes' fixed-rate timers (in the causal
+order of their phases, see esd_ros/nodes/common.py) run on wall time, the executor driven by
+spin_once, until the plant has integrated the run duration; then every timer stops. Either way
+the recorder is then drained (until it holds every message the nodes published) and closed.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 import signal
@@ -28,19 +32,11 @@ from esd_ros.nodes.planner import PlannerNode
 from esd_ros.nodes.recorder import RecorderNode
 from esd_ros.nodes.safety_filter import SafetyFilterNode
 from esd_ros.nodes.velocity_controller import VelocityControllerNode
-from esd_ros.topics import (
-    CLOCK,
-    DIAGNOSTICS,
-    LATCHED_TOPICS,
-    PER_TICK_TOPICS,
-    TOPICS,
-)
+from esd_ros.topics import CLOCK, DIAGNOSTICS, TOPICS
 
 SPIN_TIMEOUT_S = 0.05
 DEFAULT_CONNECT_TIMEOUT_S = 15.0
 DEFAULT_STALL_TIMEOUT_S = 10.0
-# Drain: the recorder is idle once this many consecutive spins brought nothing new.
-_IDLE_SPINS = 3
 
 
 class GraphError(RuntimeError):
@@ -53,13 +49,30 @@ class GraphOptions:
     bag: Path
     mode: RunMode = RunMode.LOCKSTEP
     executor: ExecutorKind = ExecutorKind.EVENTS
-    rate_hz: float = 1000.0
+    rate_hz: float = 1000.0            # plant rate; the other nodes' default rate too
     duration: float | None = None      # s; None: the scenario's run duration
     alpha: float | None = None         # 1/s; None: the scenario's
     node_parameters: dict[str, dict[str, Any]] = field(default_factory=dict)
     log_level: str = 'warn'            # rcutils severity for the nodes' loggers
     connect_timeout_s: float = DEFAULT_CONNECT_TIMEOUT_S
     stall_timeout_s: float = DEFAULT_STALL_TIMEOUT_S
+
+
+@dataclass(frozen=True)
+class LoopReport:
+    """How one node's realtime timer kept its rate (from its TickMonitor)."""
+
+    node: str
+    rate_hz: float                # configured
+    achieved_rate_hz: float       # callbacks per second over the run
+    ticks: int
+    late_ticks: int               # started more than half a period after their slot
+    missed_periods: int           # slots without a callback (the timer skips them)
+
+    @property
+    def late_share(self) -> float:
+        """:return: late ticks over all ticks."""
+        return self.late_ticks / self.ticks if self.ticks else 0.0
 
 
 @dataclass(frozen=True)
@@ -70,6 +83,8 @@ class GraphRunResult:
     wall_seconds: float         # from the plant's start to the last tick
     message_counts: dict[str, int]
     interrupted: bool
+    loops: tuple[LoopReport, ...] = ()   # realtime: one per timer-driven node
+    dropped_periods: int = 0    # realtime: plant periods skipped after stalls beyond its catch-up
 
     @property
     def speed_factor(self) -> float:
@@ -111,10 +126,19 @@ class InProcessGraph:
     def _create_nodes(self) -> None:
         options = self.options
         lockstep = options.mode is RunMode.LOCKSTEP
-        sim_time = {'use_sim_time': lockstep}
+        # Every node in the graph's mode at the graph's rate; realtime timers start when the
+        # graph is connected (autostart false), the plant's first.
+        common = {'use_sim_time': lockstep, 'mode': options.mode.value,
+                  'rate_hz': float(options.rate_hz), 'autostart': False}
         scenario = {'scenario': options.scenario}
         alpha = {} if options.alpha is None else {'alpha': float(options.alpha)}
-        duration = {} if options.duration is None else {'duration': float(options.duration)}
+        duration_s = options.duration
+        if duration_s is None and not lockstep:
+            from esd_ros.model.planner import CutPlanner
+            from esd_ros.model.scenario import load_scenario
+
+            duration_s = CutPlanner(load_scenario(options.scenario)).duration
+        duration = {} if duration_s is None else {'duration': float(duration_s)}
         extra = options.node_parameters
 
         def build(factory: type[Node], parameters: dict[str, Any], name: str) -> Node:
@@ -124,19 +148,22 @@ class InProcessGraph:
             return node
 
         # The recorder first, so it is there before anything is published.
-        self.recorder = build(RecorderNode, {**sim_time, 'bag': str(options.bag)}, 'recorder')
+        self.recorder = build(
+            RecorderNode, {'use_sim_time': lockstep, 'bag': str(options.bag)}, 'recorder'
+        )
         self.plant = build(
             EndoscopePlantNode,
-            {**scenario, **duration, 'mode': options.mode.value, 'rate_hz': options.rate_hz,
+            {**scenario, **duration, 'mode': options.mode.value, 'rate_hz': float(options.rate_hz),
              'autostart': False},
             'endoscope_plant',
         )
-        self.controller = build(VelocityControllerNode, sim_time, 'velocity_controller')
+        self.controller = build(VelocityControllerNode, common, 'velocity_controller')
         self.safety_filter = build(
-            SafetyFilterNode, {**sim_time, **scenario, **alpha}, 'safety_filter'
+            SafetyFilterNode, {**common, **scenario, **alpha}, 'safety_filter'
         )
+        planner_duration = {} if options.duration is None else duration
         self.planner = build(
-            PlannerNode, {**sim_time, **scenario, **alpha, **duration}, 'planner'
+            PlannerNode, {**common, **scenario, **alpha, **planner_duration}, 'planner'
         )
         self.executor = make_executor(options.executor, context=self.context)
         for node in self.nodes:
@@ -182,15 +209,14 @@ class InProcessGraph:
                                  f'{self.options.connect_timeout_s} s: {missing}')
             self.executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
 
-    def run(self) -> GraphRunResult:
+    def run(self, on_spin: Callable[[], None] | None = None) -> GraphRunResult:
         """
-        Run to the end of the scenario (lockstep) and drain the recorder.
+        Run to the end of the scenario (lockstep) or of its duration (realtime), then drain.
 
+        :param on_spin: called between executor spins (tests act on the running graph with it).
         :return: what ran. On Ctrl-C the bag is still closed with all that was received.
         :raises GraphError: when the graph does not connect or stalls.
         """
-        if self.options.mode is not RunMode.LOCKSTEP:
-            raise GraphError('the in-process graph runs in lockstep mode')
         interrupted = False
         previous_handlers: dict[int, object] = {}
         if threading.current_thread() is threading.main_thread():
@@ -203,25 +229,17 @@ class InProcessGraph:
         try:
             self.wait_until_connected()
             wall_start = time.monotonic()
-            self.plant.start()
-            last_tick, last_progress = -1, time.monotonic()
-            while not self.plant.finished:
-                self.executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
-                if self._stop_requested:
-                    raise KeyboardInterrupt
-                tick = self.plant.tick
-                if tick != last_tick:
-                    last_tick, last_progress = tick, time.monotonic()
-                elif time.monotonic() - last_progress > self.options.stall_timeout_s:
-                    raise GraphError(
-                        f'lockstep stalled at tick {tick}: no command for '
-                        f'{self.options.stall_timeout_s} s'
-                    )
+            if self.options.mode is RunMode.LOCKSTEP:
+                self._run_lockstep(on_spin)
+            else:
+                self._run_realtime(on_spin)
             wall_end = time.monotonic()
+            self._stop_timers()
             self._drain()
         except KeyboardInterrupt:
             interrupted = True
             wall_end = time.monotonic()
+            self._stop_timers()
         finally:
             self.recorder.close()
             for signum, handler in previous_handlers.items():
@@ -233,7 +251,72 @@ class InProcessGraph:
             wall_seconds=wall_end - wall_start,
             message_counts=dict(self.recorder.message_counts),
             interrupted=interrupted,
+            loops=self.loop_reports(wall_end - wall_start),
+            dropped_periods=self.plant.dropped_periods,
         )
+
+    def _run_lockstep(self, on_spin: Callable[[], None] | None) -> None:
+        self.plant.start()
+        last_tick, last_progress = -1, time.monotonic()
+        while not self.plant.finished:
+            self.executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
+            if self._stop_requested:
+                raise KeyboardInterrupt
+            if on_spin is not None:
+                on_spin()
+            tick = self.plant.tick
+            if tick != last_tick:
+                last_tick, last_progress = tick, time.monotonic()
+            elif time.monotonic() - last_progress > self.options.stall_timeout_s:
+                raise GraphError(
+                    f'lockstep stalled at tick {tick}: no command for '
+                    f'{self.options.stall_timeout_s} s'
+                )
+
+    def _run_realtime(self, on_spin: Callable[[], None] | None) -> None:
+        # The plant first (its first tick publishes the initial state), then the stages
+        # downstream; each timer puts itself on its phase of the period.
+        self.plant.start()
+        for node in self.timed_nodes[1:]:
+            node.timer.start()
+        spin_once = self.executor.spin_once
+        while not self.plant.finished:
+            spin_once(timeout_sec=SPIN_TIMEOUT_S)
+            if self._stop_requested:
+                raise KeyboardInterrupt
+            if on_spin is not None:
+                on_spin()
+
+    @property
+    def timed_nodes(self) -> tuple[Node, ...]:
+        """:return: the realtime timer-driven nodes, in causal order (empty in lockstep)."""
+        if self.options.mode is RunMode.LOCKSTEP:
+            return ()
+        return (self.plant, self.planner, self.safety_filter, self.controller)
+
+    def _stop_timers(self) -> None:
+        for node in self.timed_nodes:
+            node.timer.stop()
+
+    def loop_reports(self, wall_seconds: float) -> tuple[LoopReport, ...]:
+        """
+        Summarise how each realtime timer kept its rate.
+
+        :param wall_seconds: how long the timers ran.
+        :return: one report per timer-driven node (none in lockstep).
+        """
+        reports = []
+        for node in self.timed_nodes:
+            monitor = node.timer.monitor
+            reports.append(LoopReport(
+                node=node.get_name(),
+                rate_hz=node.settings.rate_hz,
+                achieved_rate_hz=monitor.ticks / wall_seconds if wall_seconds > 0 else 0.0,
+                ticks=monitor.ticks,
+                late_ticks=monitor.late_ticks,
+                missed_periods=monitor.missed_periods,
+            ))
+        return tuple(reports)
 
     def request_stop(self) -> None:
         """Stop the run after the current callback; the bag is closed with all received."""
@@ -244,26 +327,28 @@ class InProcessGraph:
         # EventsExecutor is known to crash when a callback raises).
         self.request_stop()
 
+    def published_counts(self) -> dict[str, int]:
+        """:return: messages the graph's nodes have published, per topic."""
+        counts: dict[str, int] = {}
+        for node in self.nodes:
+            for topic, publisher in getattr(node, 'publishers_by_topic', {}).items():
+                counts[topic] = counts.get(topic, 0) + publisher.count
+        return counts
+
     def _drain(self) -> None:
-        """Spin until the recorder holds every message the final tick produced."""
-        per_tick = self.plant.tick + 1
-        expected = {topic: per_tick for topic in PER_TICK_TOPICS}
-        expected.update({topic: 1 for topic in LATCHED_TOPICS})
+        """Spin until the recorder holds every message the nodes published."""
         counts = self.recorder.received_counts
         deadline = time.monotonic() + self.options.stall_timeout_s
-        while any(counts.get(topic, count) < count for topic, count in expected.items()):
+        while True:
+            expected = {topic: n for topic, n in self.published_counts().items()
+                        if topic in counts}
+            missing = {topic: f'{counts[topic]}/{n}' for topic, n in expected.items()
+                       if counts[topic] < n}
+            if not missing:
+                break
             if time.monotonic() > deadline:
-                raise GraphError(
-                    'recorder missing messages after the run: '
-                    + ', '.join(f'{t} {counts.get(t)}/{n}' for t, n in expected.items()
-                                if counts.get(t, n) < n)
-                )
+                raise GraphError(f'recorder missing messages after the run: {missing}')
             self.executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
-        idle = 0
-        while idle < _IDLE_SPINS:  # anything else in flight (diagnostics)
-            before = self.recorder.total_messages
-            self.executor.spin_once(timeout_sec=SPIN_TIMEOUT_S / _IDLE_SPINS)
-            idle = idle + 1 if self.recorder.total_messages == before else 0
 
     def close(self) -> None:
         """Destroy the nodes and the executor, shut the context down; idempotent."""

@@ -2,7 +2,23 @@
 The one table of topics, message types and QoS (design.md section 3).
 
 Nodes, the recorder, the in-process graph and the offline tools all read it, so a topic's name,
-type and QoS are written down exactly once.
+type, QoS and how its freshness is judged are written down exactly once.
+
+QoS: reliable keep-last (depth 10) for the control topics; reliable transient-local depth 1 for
+/scenario, /reference_path and /markers, so a late joiner (RViz, Foxglove, a recorder started
+late) gets the last value; /clock as rclpy's time source reads it.
+
+Staleness is *not* a DDS deadline. It is judged in the node, on its own timer, from the age of
+each input on the node clock: ``now - header.stamp`` for stamped messages, ``now - receive
+time`` for /joint_command (a Float64MultiArray has no header), as ros2_control and MoveIt Servo
+do (column ``freshness`` below). Measured on this stack (Fast DDS, 50 ms deadline): set on both
+sides, the first missed-deadline event came 48 ms after the publisher stopped and every publish
+cost 16 us instead of 12; requested by the subscriber only, the endpoints are incompatible and
+0 of 50 messages arrived (what a third-party publisher with default QoS would get); QoS event
+callbacks are where the EventsExecutor deadlocks or crashes (rmw_fastrtps #890, rclpy #1644);
+and a DDS deadline runs on wall time, meaningless in lockstep. The in-node check needs no rmw
+support, reacts on the first tick after the timeout (test_watchdog.py: zero output within the
+timeout plus two periods), and makes the watchdog's action (zero output) part of that tick.
 """
 
 from __future__ import annotations
@@ -22,12 +38,29 @@ BASE_FRAME = 'base_link'
 CONTROL_QUEUE_DEPTH = 10
 # The recorder must never drop a message in lockstep bursts: it is the evidence.
 RECORDER_QUEUE_DEPTH = 1000
+# A reliable writer drops what its keep-last history no longer holds: a recorder in another
+# process that falls 10 messages behind would lose them. Writers keep this much history.
+PUBLISHER_HISTORY_DEPTH = 1000
 
 
 class QosClass(enum.Enum):
     CONTROL = 'control'    # reliable keep-last: state, references and commands
     LATCHED = 'latched'    # reliable transient-local depth 1: late joiners get the last value
     CLOCK = 'clock'        # /clock: reliable publisher, compatible with rclpy's best-effort reader
+
+
+class Cadence(enum.Enum):
+    ONCE = 'once'          # published once per run (at start)
+    PER_TICK = 'per_tick'  # one message per plant tick in lockstep
+    PERIODIC = 'periodic'  # at a lower rate of its own (diagnostics, the markers' tip trail)
+
+
+class Freshness(enum.Enum):
+    """How a subscriber judges the age of this topic's latest message (its watchdog)."""
+
+    NOT_WATCHED = 'not_watched'
+    HEADER_STAMP = 'header_stamp'    # now - header.stamp, on the subscriber's node clock
+    RECEIVE_TIME = 'receive_time'    # now - the time it was received (no header)
 
 
 @dataclass(frozen=True)
@@ -37,6 +70,8 @@ class TopicSpec:
     qos_class: QosClass
     publisher: str         # node that publishes it
     subscribers: tuple[str, ...]  # contract nodes that subscribe to it (recorder not listed)
+    cadence: Cadence = Cadence.PER_TICK
+    freshness: Freshness = Freshness.NOT_WATCHED
 
     @property
     def message_class(self) -> type:
@@ -68,55 +103,35 @@ DIAGNOSTICS = '/diagnostics'
 TOPICS: dict[str, TopicSpec] = {
     spec.name: spec
     for spec in (
-        TopicSpec(SCENARIO, 'std_msgs/msg/String', QosClass.LATCHED, PLANNER, ()),
-        TopicSpec(REFERENCE_PATH, 'nav_msgs/msg/Path', QosClass.LATCHED, PLANNER, ()),
+        TopicSpec(SCENARIO, 'std_msgs/msg/String', QosClass.LATCHED, PLANNER, (),
+                  Cadence.ONCE),
+        TopicSpec(REFERENCE_PATH, 'nav_msgs/msg/Path', QosClass.LATCHED, PLANNER, (),
+                  Cadence.ONCE),
         TopicSpec(REFERENCE, 'geometry_msgs/msg/PointStamped', QosClass.CONTROL, PLANNER, ()),
-        TopicSpec(
-            DESIRED_TWIST,
-            'geometry_msgs/msg/TwistStamped',
-            QosClass.CONTROL,
-            PLANNER,
-            (SAFETY_FILTER,),
-        ),
-        TopicSpec(MARKERS, 'visualization_msgs/msg/MarkerArray', QosClass.LATCHED, PLANNER, ()),
-        TopicSpec(
-            SAFE_TWIST,
-            'geometry_msgs/msg/TwistStamped',
-            QosClass.CONTROL,
-            SAFETY_FILTER,
-            (VELOCITY_CONTROLLER,),
-        ),
+        TopicSpec(DESIRED_TWIST, 'geometry_msgs/msg/TwistStamped', QosClass.CONTROL, PLANNER,
+                  (SAFETY_FILTER,), freshness=Freshness.HEADER_STAMP),
+        # The static scenario markers plus the tip trail, republished whole at the trail rate:
+        # a transient-local late joiner gets the last message only, so it must hold everything.
+        TopicSpec(MARKERS, 'visualization_msgs/msg/MarkerArray', QosClass.LATCHED, PLANNER, (),
+                  Cadence.PERIODIC),
+        TopicSpec(SAFE_TWIST, 'geometry_msgs/msg/TwistStamped', QosClass.CONTROL,
+                  SAFETY_FILTER, (VELOCITY_CONTROLLER,), freshness=Freshness.HEADER_STAMP),
         TopicSpec(BARRIER, 'std_msgs/msg/Float64MultiArray', QosClass.CONTROL, SAFETY_FILTER, ()),
-        TopicSpec(
-            JOINT_COMMAND,
-            'std_msgs/msg/Float64MultiArray',
-            QosClass.CONTROL,
-            VELOCITY_CONTROLLER,
-            (ENDOSCOPE_PLANT,),
-        ),
-        TopicSpec(
-            JOINT_STATES,
-            'sensor_msgs/msg/JointState',
-            QosClass.CONTROL,
-            ENDOSCOPE_PLANT,
-            (VELOCITY_CONTROLLER,),
-        ),
-        TopicSpec(
-            EE_POSE,
-            'geometry_msgs/msg/PoseStamped',
-            QosClass.CONTROL,
-            ENDOSCOPE_PLANT,
-            (PLANNER, SAFETY_FILTER),
-        ),
-        TopicSpec(
-            EE_TWIST, 'geometry_msgs/msg/TwistStamped', QosClass.CONTROL, ENDOSCOPE_PLANT, ()
-        ),
+        TopicSpec(JOINT_COMMAND, 'std_msgs/msg/Float64MultiArray', QosClass.CONTROL,
+                  VELOCITY_CONTROLLER, (ENDOSCOPE_PLANT,), freshness=Freshness.RECEIVE_TIME),
+        TopicSpec(JOINT_STATES, 'sensor_msgs/msg/JointState', QosClass.CONTROL,
+                  ENDOSCOPE_PLANT, (VELOCITY_CONTROLLER,), freshness=Freshness.HEADER_STAMP),
+        TopicSpec(EE_POSE, 'geometry_msgs/msg/PoseStamped', QosClass.CONTROL, ENDOSCOPE_PLANT,
+                  (PLANNER, SAFETY_FILTER), freshness=Freshness.HEADER_STAMP),
+        TopicSpec(EE_TWIST, 'geometry_msgs/msg/TwistStamped', QosClass.CONTROL,
+                  ENDOSCOPE_PLANT, ()),
         TopicSpec(CLOCK, 'rosgraph_msgs/msg/Clock', QosClass.CLOCK, ENDOSCOPE_PLANT, ()),
     )
 }
 # /diagnostics has one publisher per node; it is recorded like the rest.
 DIAGNOSTICS_SPEC = TopicSpec(
-    DIAGNOSTICS, 'diagnostic_msgs/msg/DiagnosticArray', QosClass.CONTROL, '*', ()
+    DIAGNOSTICS, 'diagnostic_msgs/msg/DiagnosticArray', QosClass.CONTROL, '*', (),
+    Cadence.PERIODIC,
 )
 RECORDED_TOPICS: tuple[TopicSpec, ...] = (*TOPICS.values(), DIAGNOSTICS_SPEC)
 
@@ -144,6 +159,20 @@ def qos_profile(qos_class: QosClass, *, depth: int | None = None) -> QoSProfile:
     )
 
 
+def publisher_qos(name: str, *, depth: int | None = None) -> QoSProfile:
+    """
+    Return the QoS a node publishes a contract topic with.
+
+    :param name: a topic of the contract.
+    :param depth: keep-last depth override (default: a deep history, except latched topics).
+    :return: its QoS profile for the writer side.
+    """
+    spec = DIAGNOSTICS_SPEC if name == DIAGNOSTICS else TOPICS[name]
+    if depth is None and spec.qos_class is not QosClass.LATCHED:
+        depth = PUBLISHER_HISTORY_DEPTH
+    return qos_profile(spec.qos_class, depth=depth)
+
+
 def topic_qos(name: str, *, depth: int | None = None) -> QoSProfile:
     """
     Return the QoS profile of a contract topic.
@@ -166,11 +195,15 @@ def message_class(type_name: str) -> type:
     package, kind, name = type_name.split('/')
     return getattr(importlib.import_module(f'{package}.{kind}'), name)
 
-# One message per plant tick on each of these in lockstep (the drain and the tests count them).
+
+# One message per plant tick on each of these in lockstep (the drain and the tests count them),
+# in the causal order of a tick.
 PER_TICK_TOPICS = (
     CLOCK, JOINT_STATES, EE_TWIST, EE_POSE, REFERENCE, DESIRED_TWIST, SAFE_TWIST, BARRIER,
     JOINT_COMMAND,
 )
+# Transient-local topics published exactly once per run (/markers is latched but periodic).
 LATCHED_TOPICS = tuple(
-    name for name, spec in TOPICS.items() if spec.qos_class is QosClass.LATCHED
+    name for name, spec in TOPICS.items()
+    if spec.qos_class is QosClass.LATCHED and spec.cadence is Cadence.ONCE
 )

@@ -26,7 +26,7 @@ Physics uses header stamps, never record times.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 import math
 from pathlib import Path
 from typing import Any
@@ -50,6 +50,7 @@ from esd_ros.model.safe_set import ConstraintKind, SafeSet, activation_mask_over
 from esd_ros.model.scenario import Scenario, ScenarioError, parse_scenario
 from esd_ros.topics import (
     DESIRED_TWIST,
+    DIAGNOSTICS,
     EE_POSE,
     EE_TWIST,
     REFERENCE,
@@ -90,10 +91,15 @@ POSE_TYPE = 'geometry_msgs/msg/PoseStamped'
 TWIST_TYPE = 'geometry_msgs/msg/TwistStamped'
 POINT_TYPE = 'geometry_msgs/msg/PointStamped'
 PATH_TYPE = 'nav_msgs/msg/Path'
+DIAGNOSTICS_TYPE = 'diagnostic_msgs/msg/DiagnosticArray'
 # Topics verification decodes whole; the others are only counted (and their stamps read).
 DECODED_TOPICS = (
     SCENARIO, EE_POSE, EE_TWIST, SAFE_TWIST, DESIRED_TWIST, REFERENCE, REFERENCE_PATH,
+    DIAGNOSTICS,  # ~1 message per node per second: the plant's reports name its disturbance
 )
+PLANT_STATUS_NAME = 'esd_ros/endoscope_plant'
+DISTURBANCE_KEY = 'disturbance'
+DISTURBANCE_BOUND_KEY = 'disturbance_torque_bound'
 
 
 # --- Report -------------------------------------------------------------------------------------
@@ -231,6 +237,8 @@ class VerificationReport:
     conservatism: ConservatismReport | None = None
     completeness: CompletenessReport | None = None
     warnings: tuple[str, ...] = field(default_factory=tuple)
+    disturbance: str | None = None              # the plant's disturbance SPEC, when recorded
+    disturbance_torque_bound: float | None = None  # its ||d||_inf (N | N m)
 
     @property
     def safe(self) -> bool:
@@ -869,7 +877,7 @@ def verify_bag(
         reference=_series(contents, REFERENCE, POINT_TYPE, notes),
         reference_path=_reference_path(contents, notes),
     )
-    return verify_trajectory(
+    report = verify_trajectory(
         scenario,
         stamps,
         values[:, :3],
@@ -881,6 +889,28 @@ def verify_bag(
         scenario_source=scenario_source,
         notes=notes,
     )
+    spec, bound = _recorded_disturbance(contents)
+    return replace(report, disturbance=spec, disturbance_torque_bound=bound)
+
+
+def _recorded_disturbance(contents: BagContents) -> tuple[str | None, float | None]:
+    """Read the plant's disturbance SPEC and bound from its /diagnostics reports."""
+    records = contents.topics.get(DIAGNOSTICS)
+    if records is None or records.info.type_name != DIAGNOSTICS_TYPE:
+        return None, None
+    for data in records.data:
+        try:
+            message = contents.deserialize(DIAGNOSTICS, data)
+        except BagReadError:
+            continue
+        for status in message.status:
+            if status.name != PLANT_STATUS_NAME:
+                continue
+            values = {item.key: item.value for item in status.values}
+            if DISTURBANCE_KEY in values:
+                bound = values.get(DISTURBANCE_BOUND_KEY)
+                return values[DISTURBANCE_KEY], float(bound) if bound is not None else None
+    return None, None
 
 
 def _recorded_scenario(contents: BagContents) -> Scenario | None:
@@ -978,6 +1008,9 @@ def format_report(report: VerificationReport) -> str:
     if report.truncated:
         lines.append(f'TRUNCATED: {report.completeness.truncation}; judged on the '
                      f'{report.completeness.messages} messages read')
+    if report.disturbance is not None:
+        lines.append(f'disturbance (recorded by the plant): {report.disturbance} '
+                     f'(||d||_inf {report.disturbance_torque_bound:g})')
     for warning in report.warnings:
         lines.append(f'warning: {warning}')
     lines.append(f'verdict: {"SAFE" if report.safe else "UNSAFE"}')

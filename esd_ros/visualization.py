@@ -1,6 +1,9 @@
-"""RViz / Foxglove views of a scenario: the reference path and the tumor/marking markers."""
+"""RViz / Foxglove views of a scenario: reference path, tumor/marking markers, tip trail."""
 
 from __future__ import annotations
+
+from collections import deque
+from collections.abc import Sequence
 
 from builtin_interfaces.msg import Time as TimeMsg
 from geometry_msgs.msg import Point, PoseStamped
@@ -22,6 +25,10 @@ DEPTH_COLOR = ColorRGBA(r=0.6, g=0.9, b=0.6, a=0.15)
 SAFE_POINT_COLOR = ColorRGBA(r=0.1, g=0.3, b=0.95, a=1.0)
 UNSAFE_POINT_COLOR = ColorRGBA(r=0.95, g=0.1, b=0.1, a=1.0)
 PATH_COLOR = ColorRGBA(r=0.9, g=0.2, b=0.2, a=0.9)
+TRAIL_COLOR = ColorRGBA(r=1.0, g=0.8, b=0.1, a=1.0)
+TRAIL_LINE_WIDTH = 0.00015       # m
+TRAIL_NAMESPACE = 'esd_tip_trail'
+DEFAULT_TRAIL_POINTS = 600       # a minute of trail at 10 Hz
 
 
 def reference_path_message(waypoints: np.ndarray, stamp: TimeMsg) -> Path:
@@ -104,3 +111,66 @@ def scenario_markers(scenario: Scenario, planner: CutPlanner, stamp: TimeMsg) ->
                    for p in planner.path.waypoints]
     markers.append(line)
     return MarkerArray(markers=markers)
+
+
+class ScenarioMarkers:
+    """
+    The /markers content: the scenario markers (built once) plus a trail of tip positions.
+
+    /markers is transient-local with depth 1, so a late joiner gets the last message only:
+    every message carries the static markers and the whole trail (bounded in length).
+    """
+
+    def __init__(self, scenario: Scenario, planner: CutPlanner, stamp: TimeMsg, *,
+                 max_trail_points: int = DEFAULT_TRAIL_POINTS) -> None:
+        """
+        Build the static markers and an empty trail.
+
+        :param scenario: the effective scenario.
+        :param planner: its planner.
+        :param stamp: header stamp of the static markers.
+        :param max_trail_points: trail length; older points are dropped.
+        """
+        self._array = scenario_markers(scenario, planner, stamp)
+        trail = Marker()
+        trail.header.frame_id = BASE_FRAME
+        trail.header.stamp = stamp
+        trail.ns = TRAIL_NAMESPACE
+        trail.id = 0
+        trail.type = Marker.LINE_STRIP
+        trail.action = Marker.ADD
+        trail.pose.orientation.w = 1.0
+        trail.scale.x = TRAIL_LINE_WIDTH
+        trail.color = TRAIL_COLOR
+        self._trail = trail
+        self._points: deque[Point] = deque(maxlen=max_trail_points)
+
+    @property
+    def trail_length(self) -> int:
+        """:return: points in the trail."""
+        return len(self._points)
+
+    def add_trail_point(self, position: Sequence[float]) -> None:
+        """
+        Append a tip position to the trail.
+
+        :param position: (x, y, z) in m.
+        """
+        self._points.append(Point(x=float(position[0]), y=float(position[1]),
+                                  z=float(position[2])))
+
+    def message(self, stamp: TimeMsg | None = None) -> MarkerArray:
+        """
+        Return the whole marker array (static markers, then the trail once it has 2 points).
+
+        :param stamp: the trail's header stamp (None: keep the previous one).
+        :return: the array (the same object every call; rclpy serializes on publish).
+        """
+        if stamp is not None:
+            self._trail.header.stamp = stamp
+        self._trail.points = list(self._points)
+        markers = self._array.markers
+        has_trail = bool(markers) and markers[-1] is self._trail
+        if len(self._points) >= 2 and not has_trail:
+            markers.append(self._trail)
+        return self._array

@@ -3,7 +3,8 @@ Property-based tests of esd_ros.model.cbf_filter against an independent brute-fo
 
 The reference enumerates every subset of the active constraints, solves the KKT equality system
 of each with numpy and keeps the cheapest candidate that is primal feasible with nonnegative
-multipliers: slow, but exact and sharing no code with the filter.
+multipliers: slow, but exact and sharing no code with the filter. Every property runs both
+solvers (the exact one and OSQP) on the same inputs and also compares them with each other.
 """
 
 import itertools
@@ -14,7 +15,15 @@ from hypothesis import strategies as st
 import numpy as np
 import pytest
 
-from esd_ros.model.cbf_filter import CbfSafetyFilter, FilterResult, FilterStatus
+from esd_ros.model import cbf_filter
+from esd_ros.model.cbf_filter import (
+    DEFAULT_SOLVER,
+    CbfSafetyFilter,
+    FilterResult,
+    FilterStatus,
+    SolverKind,
+)
+from esd_ros.model.qp_exact import ExactSolution, QpStatus
 from esd_ros.model.safe_set import BarrierSpec, ConstraintKind, SafeSet
 
 CONSTRAINT_TOLERANCE = 1e-9  # m/s, the filter's guarantee on every active constraint
@@ -23,6 +32,7 @@ REFERENCE_TOLERANCE = 1e-12  # m/s, feasibility / multiplier slack inside the re
 RANK_TOLERANCE = 1e-9  # singular value below which a subset counts as dependent
 EXAMPLES = 300
 HOLDS = (FilterStatus.HOLD_INFEASIBLE, FilterStatus.HOLD_CHECK_FAILED)
+SOLVERS = tuple(SolverKind)
 
 # --- independent reference -----------------------------------------------------------------
 
@@ -83,15 +93,15 @@ def unit(vector):
 
 
 @st.composite
-def barrier_problems(draw, allow_depth=True):
+def barrier_problems(draw, allow_depth=True, max_tumors=4):
     """
-    Tip outside the margins of 1..4 random spheres, optionally with a depth row.
+    Tip outside the margins of 1..max_tumors random spheres, optionally with a depth row.
 
     :return: (safe_set, position, values, gradients, active).
     """
     position = np.array(draw(st.tuples(*[st.floats(-0.05, 0.05)] * 3)))
     specs = []
-    for index in range(draw(st.integers(1, 4))):
+    for index in range(draw(st.integers(1, max_tumors))):
         distance = draw(st.floats(1e-3, 0.02))
         margin = distance * draw(st.floats(0.05, 1.0))  # h = distance - margin >= 0
         center = position - distance * unit(draw(direction))
@@ -116,21 +126,12 @@ def barrier_problems(draw, allow_depth=True):
     return safe_set, position, values, gradients, active
 
 
-def make_filter(size, alpha):
-    return CbfSafetyFilter(size, alpha=alpha)
+def make_filter(size, alpha, solver=DEFAULT_SOLVER, **kwargs):
+    return CbfSafetyFilter(size, alpha=alpha, solver=solver, **kwargs)
 
 
-# --- properties ----------------------------------------------------------------------------
-
-
-@settings(max_examples=EXAMPLES, deadline=None)
-@given(problem=barrier_problems(), desired=st.tuples(*[speed_component] * 3), alpha=alphas)
-def test_output_is_safe_and_matches_the_reference(problem, desired, alpha):
-    _, _, values, gradients, active = problem
-    desired = np.array(desired)
-    result = make_filter(len(values), alpha).filter(desired, values, gradients, active)
-    reference = brute_force_qp(desired, values, gradients, active, alpha)
-
+def check_against_reference(result, reference, values, gradients, active, alpha):
+    """Assert what every filter answer must satisfy, given the brute-force reference."""
     assert isinstance(result, FilterResult)
     assert result.safe_velocity.shape == (3,)
     assert np.all(np.isfinite(result.safe_velocity))
@@ -151,8 +152,50 @@ def test_output_is_safe_and_matches_the_reference(problem, desired, alpha):
     assert np.max(np.abs(result.safe_velocity - reference)) <= MATCH_TOLERANCE
     if result.status is FilterStatus.NOMINAL:
         assert result.solve_time_s == 0.0
+        assert result.solver is None
     else:
         assert result.solve_time_s > 0.0
+        assert result.solver in SOLVERS
+
+
+# --- properties ----------------------------------------------------------------------------
+
+
+@settings(max_examples=EXAMPLES, deadline=None)
+@given(problem=barrier_problems(), desired=st.tuples(*[speed_component] * 3), alpha=alphas)
+def test_output_is_safe_and_matches_the_reference(problem, desired, alpha):
+    _, _, values, gradients, active = problem
+    desired = np.array(desired)
+    reference = brute_force_qp(desired, values, gradients, active, alpha)
+    results = {}
+    for solver in SOLVERS:
+        results[solver] = make_filter(len(values), alpha, solver).filter(
+            desired, values, gradients, active
+        )
+        check_against_reference(results[solver], reference, values, gradients, active, alpha)
+    exact, general = results[SolverKind.EXACT], results[SolverKind.OSQP]
+    # The same NOMINAL decision and slack bits; the same velocity to 1e-9 whenever both answer.
+    if FilterStatus.NOMINAL in (exact.status, general.status):
+        assert exact.status is general.status is FilterStatus.NOMINAL
+        assert exact.safe_velocity.tobytes() == general.safe_velocity.tobytes()
+        assert exact.constraint_slack.tobytes() == general.constraint_slack.tobytes()
+    elif exact.status is general.status is FilterStatus.ACTIVE:
+        assert np.max(np.abs(exact.safe_velocity - general.safe_velocity)) <= MATCH_TOLERANCE
+
+
+@settings(max_examples=EXAMPLES, deadline=None)
+@given(
+    problem=barrier_problems(max_tumors=8),
+    desired=st.tuples(*[speed_component] * 3),
+    alpha=alphas,
+)
+def test_up_to_nine_constraints_match_the_reference(problem, desired, alpha):
+    _, _, values, gradients, active = problem
+    desired = np.array(desired)
+    reference = brute_force_qp(desired, values, gradients, active, alpha)
+    for solver in SOLVERS:
+        result = make_filter(len(values), alpha, solver).filter(desired, values, gradients, active)
+        check_against_reference(result, reference, values, gradients, active, alpha)
 
 
 @settings(max_examples=EXAMPLES, deadline=None)
@@ -161,19 +204,21 @@ def test_safe_desired_velocity_is_returned_unchanged(problem, desired, alpha):
     _, _, values, gradients, active = problem
     desired = np.array(desired)
     slack = active_slack(desired, values, gradients, active, alpha)
-    result = make_filter(len(values), alpha).filter(desired, values, gradients, active)
-    if np.all(slack >= 0.0):
-        assert result.status is FilterStatus.NOMINAL
-        assert result.safe_velocity.tobytes() == desired.tobytes()
-        assert result.safe_velocity is not desired
-    else:
-        # Never passed through: either corrected to satisfy every constraint, or a zero hold.
-        assert result.status is not FilterStatus.NOMINAL
-        if result.status is FilterStatus.ACTIVE:
-            slack = active_slack(result.safe_velocity, values, gradients, active, alpha)
-            assert np.all(slack >= -CONSTRAINT_TOLERANCE)
+    for solver in SOLVERS:
+        result = make_filter(len(values), alpha, solver).filter(desired, values, gradients,
+                                                                active)
+        if np.all(slack >= 0.0):
+            assert result.status is FilterStatus.NOMINAL
+            assert result.safe_velocity.tobytes() == desired.tobytes()
+            assert result.safe_velocity is not desired
         else:
-            assert np.array_equal(result.safe_velocity, np.zeros(3))
+            # Never passed through: either corrected to satisfy every constraint, or a hold.
+            assert result.status is not FilterStatus.NOMINAL
+            if result.status is FilterStatus.ACTIVE:
+                slack_out = active_slack(result.safe_velocity, values, gradients, active, alpha)
+                assert np.all(slack_out >= -CONSTRAINT_TOLERANCE)
+            else:
+                assert np.array_equal(result.safe_velocity, np.zeros(3))
 
 
 @settings(max_examples=EXAMPLES, deadline=None)
@@ -192,9 +237,11 @@ def test_velocity_scaled_into_the_safe_set_is_nominal(problem, heading, speed, a
     with np.errstate(over='ignore'):  # a denormal rate gives an infinite (harmless) limit
         limit = np.min(alpha * values[approaching] / -rates[approaching], initial=math.inf)
     desired = heading * min(speed, 0.5 * limit)
-    result = make_filter(len(values), alpha).filter(desired, values, gradients, active)
-    assert result.status is FilterStatus.NOMINAL
-    assert result.safe_velocity.tobytes() == desired.tobytes()
+    for solver in SOLVERS:
+        result = make_filter(len(values), alpha, solver).filter(desired, values, gradients,
+                                                                active)
+        assert result.status is FilterStatus.NOMINAL
+        assert result.safe_velocity.tobytes() == desired.tobytes()
 
 
 @settings(max_examples=EXAMPLES, deadline=None)
@@ -225,27 +272,31 @@ def test_conflicting_constraints_hold(axis, depths, distance, desired, alpha, ex
     values, gradients = SafeSet(specs).evaluate(position)
     active = np.ones(len(specs), dtype=bool)
     assert brute_force_qp(np.array(desired), values, gradients, active, alpha) is None
-    result = make_filter(len(specs), alpha).filter(desired, values, gradients, active)
-    assert result.status in HOLDS
-    assert np.array_equal(result.safe_velocity, np.zeros(3))
-    assert np.all(np.isfinite(result.safe_velocity))
-    np.testing.assert_allclose(result.constraint_slack, alpha * values, rtol=0, atol=1e-18)
+    for solver in SOLVERS:
+        result = make_filter(len(specs), alpha, solver).filter(desired, values, gradients, active)
+        assert result.status in HOLDS
+        assert np.array_equal(result.safe_velocity, np.zeros(3))
+        assert np.all(np.isfinite(result.safe_velocity))
+        np.testing.assert_allclose(result.constraint_slack, alpha * values, rtol=0, atol=1e-18)
 
 
-def test_tumor_and_depth_with_inverted_radii_hold():
+@pytest.mark.parametrize('solver', SOLVERS)
+def test_tumor_and_depth_with_inverted_radii_hold(solver):
     # A (mis-configured) depth shell smaller than the margin: both rows violated, opposite.
     specs = [
         BarrierSpec('tumor/a', ConstraintKind.TUMOR, (0.0, 0.0, 0.0), 0.01),
         BarrierSpec('depth/a', ConstraintKind.DEPTH, (0.0, 0.0, 0.0), 0.004),
     ]
     values, gradients = SafeSet(specs).evaluate((0.006, 0.0, 0.0))
-    result = make_filter(2, 1.0).filter([1e-3, 0.0, 0.0], values, gradients, [True, True])
+    result = make_filter(2, 1.0, solver).filter([1e-3, 0.0, 0.0], values, gradients,
+                                                [True, True])
     assert result.status in HOLDS
     assert np.array_equal(result.safe_velocity, np.zeros(3))
 
 
+@pytest.mark.parametrize('solver', SOLVERS)
 @pytest.mark.parametrize('clearance', [0.0, 1e-15, 1e-12, 1e-9])
-def test_degenerate_corner_matches_the_reference(clearance):
+def test_degenerate_corner_matches_the_reference(clearance, solver):
     # Three margins and a depth shell all touching the tip (h ~ 0): the feasible set is a thin
     # cone, OSQP's dual is degenerate and ADMM converges slowly; the refinement must still give
     # the exact answer.
@@ -261,7 +312,7 @@ def test_degenerate_corner_matches_the_reference(clearance):
     active = np.ones(4, dtype=bool)
     for desired in ([-3e-3, 1e-3, 2e-3], [2e-3, -1e-3, -4e-3], [0.0, 0.0, -1e-2]):
         desired = np.array(desired)
-        result = make_filter(4, 2.0).filter(desired, values, gradients, active)
+        result = make_filter(4, 2.0, solver).filter(desired, values, gradients, active)
         reference = brute_force_qp(desired, values, gradients, active, 2.0)
         assert reference is not None
         assert result.status in (FilterStatus.NOMINAL, FilterStatus.ACTIVE)
@@ -270,9 +321,10 @@ def test_degenerate_corner_matches_the_reference(clearance):
                       >= -CONSTRAINT_TOLERANCE)
 
 
-def test_single_constraint_by_hand():
+@pytest.mark.parametrize('solver', SOLVERS)
+def test_single_constraint_by_hand(solver):
     # h = 1 mm, gradient +x, alpha = 2: v_x >= -2 mm/s.
-    result = make_filter(1, 2.0).filter(
+    result = make_filter(1, 2.0, solver).filter(
         [-5e-3, 1e-3, 0.0], [1e-3], [[1.0, 0.0, 0.0]], [True]
     )
     assert result.status is FilterStatus.ACTIVE
@@ -293,11 +345,13 @@ def test_no_active_constraints_is_nominal():
     assert result.safe_velocity.tobytes() == desired.tobytes()
 
 
-def test_inactive_rows_are_ignored():
+@pytest.mark.parametrize('solver', SOLVERS)
+def test_inactive_rows_are_ignored(solver):
     # The second row would forbid everything, but it is not active.
     values = [1e-3, -1.0]
     gradients = [[1.0, 0.0, 0.0], [0.0, 0.0, 0.0]]
-    result = make_filter(2, 1.0).filter([-3e-3, 0.0, 0.0], values, gradients, [True, False])
+    result = make_filter(2, 1.0, solver).filter([-3e-3, 0.0, 0.0], values, gradients,
+                                                [True, False])
     assert result.status is FilterStatus.ACTIVE
     np.testing.assert_allclose(result.safe_velocity, [-1e-3, 0.0, 0.0], rtol=0, atol=1e-18)
     assert result.constraint_slack[1] == math.inf
@@ -347,11 +401,13 @@ INVALID_INPUTS = [
 
 @pytest.mark.parametrize('inputs', INVALID_INPUTS)
 def test_invalid_inputs_hold(inputs):
-    result = make_filter(2, 1.0).filter(*inputs)
-    assert result.status is FilterStatus.INVALID_INPUT
-    assert np.array_equal(result.safe_velocity, np.zeros(3))
-    assert result.constraint_slack.shape == (2,)
-    assert result.solve_time_s == 0.0
+    for solver in SOLVERS:
+        result = make_filter(2, 1.0, solver).filter(*inputs)
+        assert result.status is FilterStatus.INVALID_INPUT
+        assert np.array_equal(result.safe_velocity, np.zeros(3))
+        assert result.constraint_slack.shape == (2,)
+        assert result.solve_time_s == 0.0
+        assert result.solver is None
 
 
 @settings(max_examples=EXAMPLES, deadline=None)
@@ -361,20 +417,33 @@ def test_invalid_inputs_hold(inputs):
     value=st.sampled_from([math.nan, math.inf, -math.inf]),
 )
 def test_non_finite_inputs_hold(index, flat_position, value):
-    result = make_filter(2, 1.0).filter(*with_element(index, flat_position, value))
-    assert result.status is FilterStatus.INVALID_INPUT
-    assert np.array_equal(result.safe_velocity, np.zeros(3))
-    assert np.all(np.isnan(result.constraint_slack))
+    for solver in SOLVERS:
+        result = make_filter(2, 1.0, solver).filter(*with_element(index, flat_position, value))
+        assert result.status is FilterStatus.INVALID_INPUT
+        assert np.array_equal(result.safe_velocity, np.zeros(3))
+        assert np.all(np.isnan(result.constraint_slack))
 
 
-def test_non_finite_inputs_in_inactive_rows_hold_too():
+@pytest.mark.parametrize('solver', SOLVERS)
+def test_non_finite_inputs_in_inactive_rows_hold_too(solver):
     inputs = with_element(1, 1, math.nan)
     inputs[3] = np.array([True, False])
-    assert make_filter(2, 1.0).filter(*inputs).status is FilterStatus.INVALID_INPUT
+    assert make_filter(2, 1.0, solver).filter(*inputs).status is FilterStatus.INVALID_INPUT
 
 
-def test_filter_recovers_after_invalid_and_infeasible_calls():
-    safe_filter = make_filter(2, 1.0)
+@pytest.mark.parametrize('limit_factor, valid', [(1.0, True), (1.0 + 1e-15, False)])
+def test_input_magnitude_limit_is_per_element(limit_factor, valid):
+    # Every element may reach the limit (the check is not on a sum or a norm).
+    limit = cbf_filter.MAX_INPUT_MAGNITUDE * limit_factor
+    inputs = [np.array([limit, -limit, 0.0]), np.array([limit, -limit]),
+              np.array([[limit, -limit, limit], [0.0, 1.0, 0.0]]), np.array([False, True])]
+    result = make_filter(2, 1.0).filter(*inputs)
+    assert (result.status is not FilterStatus.INVALID_INPUT) is valid
+
+
+@pytest.mark.parametrize('solver', SOLVERS)
+def test_filter_recovers_after_invalid_and_infeasible_calls(solver):
+    safe_filter = make_filter(2, 1.0, solver)
     expected = safe_filter.filter(*GOOD)
     safe_filter.filter(*with_element(0, 0, math.nan))
     opposite = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
@@ -388,8 +457,9 @@ def test_filter_recovers_after_invalid_and_infeasible_calls():
 # --- safety nets ---------------------------------------------------------------------------
 
 
-def test_failed_check_holds(monkeypatch):
-    safe_filter = make_filter(2, 1.0)
+@pytest.mark.parametrize('solver', SOLVERS)
+def test_failed_check_holds(monkeypatch, solver):
+    safe_filter = make_filter(2, 1.0, solver)
     monkeypatch.setattr(safe_filter, '_solve', lambda *args: np.array([-1.0, 0.0, 0.0]))
     result = safe_filter.filter(*GOOD)
     assert result.status is FilterStatus.HOLD_CHECK_FAILED
@@ -400,22 +470,67 @@ def test_failed_check_holds(monkeypatch):
     assert np.array_equal(result.safe_velocity, np.zeros(3))
 
 
+def broken_update(**kwargs):
+    raise ValueError('bad data')
+
+
 def test_solver_exception_holds(monkeypatch):
-    safe_filter = make_filter(2, 1.0)
-
-    def broken_update(**kwargs):
-        raise ValueError('bad data')
-
+    safe_filter = make_filter(2, 1.0, SolverKind.OSQP)
     monkeypatch.setattr(safe_filter._solver, 'update', broken_update)
     result = safe_filter.filter(*GOOD)
     assert result.status is FilterStatus.HOLD_INFEASIBLE
     assert np.array_equal(result.safe_velocity, np.zeros(3))
 
 
+def test_exact_solver_does_not_need_osqp_but_falls_back_to_it(monkeypatch):
+    safe_filter = make_filter(2, 1.0, SolverKind.EXACT)
+    monkeypatch.setattr(safe_filter._solver, 'update', broken_update)
+    result = safe_filter.filter(*GOOD)
+    assert result.status is FilterStatus.ACTIVE
+    assert result.solver is SolverKind.EXACT
+    # Infeasible: the exact solver has no answer, OSQP is asked (and is broken here): hold.
+    opposite = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
+    result = safe_filter.filter(GOOD[0], [-1e-3, -1e-3], opposite, GOOD[3])
+    assert result.status is FilterStatus.HOLD_INFEASIBLE
+    assert result.solver is SolverKind.OSQP
+    assert np.array_equal(result.safe_velocity, np.zeros(3))
+
+
+@pytest.mark.parametrize('status', [QpStatus.FAILED, QpStatus.INFEASIBLE])
+def test_exact_solver_without_answer_falls_back_to_osqp(monkeypatch, status):
+    monkeypatch.setattr(cbf_filter, 'solve_validated',
+                        lambda *args: ExactSolution(status, None, (), (), 1))
+    result = make_filter(2, 1.0, SolverKind.EXACT).filter(*GOOD)
+    expected = make_filter(2, 1.0, SolverKind.OSQP).filter(*GOOD)
+    assert result.status is expected.status is FilterStatus.ACTIVE
+    assert result.solver is SolverKind.OSQP
+    assert result.safe_velocity.tobytes() == expected.safe_velocity.tobytes()
+
+
+@pytest.mark.parametrize('bad', [(-1.0, 0.0, 0.0), (math.nan, 0.0, 0.0), (math.inf, 0.0, 0.0)])
+def test_exact_answer_failing_the_check_falls_back_to_osqp(monkeypatch, bad):
+    # Defence in depth: a "certified" answer is still checked, and a failure goes to OSQP.
+    monkeypatch.setattr(cbf_filter, 'solve_validated',
+                        lambda *args: ExactSolution(QpStatus.SOLVED, bad, (0,), (1.0,), 1))
+    result = make_filter(2, 1.0, SolverKind.EXACT).filter(*GOOD)
+    expected = make_filter(2, 1.0, SolverKind.OSQP).filter(*GOOD)
+    assert result.status is FilterStatus.ACTIVE
+    assert result.solver is SolverKind.OSQP
+    assert result.safe_velocity.tobytes() == expected.safe_velocity.tobytes()
+
+
+def test_result_names_the_solver():
+    safe_filter = make_filter(2, 1.0)
+    assert safe_filter.solver is DEFAULT_SOLVER is SolverKind.EXACT
+    assert safe_filter.filter(np.zeros(3), *GOOD[1:]).solver is None
+    assert safe_filter.filter(*GOOD).solver is SolverKind.EXACT
+    assert make_filter(2, 1.0, 'osqp').filter(*GOOD).solver is SolverKind.OSQP
+
+
 def test_out_of_range_scaled_bounds_hold_without_a_stale_answer(capfd):
     # alpha * |h| / velocity_scale = 1e31 exceeds OSQP's infinity (1e30): OSQP would reject the
     # update with a printed error and keep solving the previous problem.
-    safe_filter = CbfSafetyFilter(1, alpha=1.0)
+    safe_filter = CbfSafetyFilter(1, alpha=1.0, solver=SolverKind.OSQP)
     first = safe_filter.filter([-5e-3, 0.0, 0.0], [1e-3], [[1.0, 0.0, 0.0]], [True])
     assert first.status is FilterStatus.ACTIVE
     safe_filter.alpha = 1e31
@@ -426,9 +541,22 @@ def test_out_of_range_scaled_bounds_hold_without_a_stale_answer(capfd):
     assert captured.out == '' and captured.err == ''
 
 
-def test_nothing_is_printed(capfd):
+def test_exact_solver_has_no_range_limit(capfd):
+    # The same problem has an exact (absurd but certified) answer: v_x = alpha |h| = 1e28 m/s,
+    # which the independent check accepts; nothing is printed.
+    safe_filter = CbfSafetyFilter(1, alpha=1e31, solver=SolverKind.EXACT)
+    result = safe_filter.filter([-5e-3, 0.0, 0.0], [-1e-3], [[1.0, 0.0, 0.0]], [True])
+    assert result.status is FilterStatus.ACTIVE
+    assert result.solver is SolverKind.EXACT
+    np.testing.assert_allclose(result.safe_velocity, [1e28, 0.0, 0.0], rtol=1e-15, atol=0)
+    captured = capfd.readouterr()
+    assert captured.out == '' and captured.err == ''
+
+
+@pytest.mark.parametrize('solver', SOLVERS)
+def test_nothing_is_printed(capfd, solver):
     rng = np.random.default_rng(3)
-    safe_filter = make_filter(3, 1.0)
+    safe_filter = make_filter(3, 1.0, solver)
     for _ in range(50):
         gradients = rng.normal(size=(3, 3))
         gradients /= np.linalg.norm(gradients, axis=1, keepdims=True)
@@ -452,9 +580,10 @@ def random_sequence(seed, size, length):
     return calls
 
 
+@pytest.mark.parametrize('solver', SOLVERS)
 @pytest.mark.parametrize('size', [1, 3, 5])
-def test_two_instances_are_bitwise_identical(size):
-    first, second = make_filter(size, 0.7), make_filter(size, 0.7)
+def test_two_instances_are_bitwise_identical(size, solver):
+    first, second = make_filter(size, 0.7, solver), make_filter(size, 0.7, solver)
     statuses = set()
     for call in random_sequence(size, size, 200):
         a, b = first.filter(*call), second.filter(*call)
@@ -463,6 +592,22 @@ def test_two_instances_are_bitwise_identical(size):
         assert a.constraint_slack.tobytes() == b.constraint_slack.tobytes()
         statuses.add(a.status)
     assert FilterStatus.ACTIVE in statuses
+
+
+@pytest.mark.parametrize('solver', SOLVERS)
+@pytest.mark.parametrize('size', [2, 5])
+def test_output_does_not_depend_on_the_filter_history(size, solver):
+    # A filter that has been through valid, infeasible and invalid calls answers exactly like a
+    # fresh one: a logged tick can be replayed offline.
+    used = make_filter(size, 0.7, solver)
+    for index, call in enumerate(random_sequence(100 + size, size, 150)):
+        if index % 7 == 0:
+            used.filter(call[0] * math.nan, *call[1:])
+        fresh = make_filter(size, 0.7, solver)
+        a, b = used.filter(*call), fresh.filter(*call)
+        assert a.status is b.status
+        assert a.safe_velocity.tobytes() == b.safe_velocity.tobytes()
+        assert a.constraint_slack.tobytes() == b.constraint_slack.tobytes()
 
 
 @pytest.mark.parametrize('bad', [0.0, -1.0, math.nan, math.inf, -math.inf, '1.0', None, True])
@@ -476,8 +621,9 @@ def test_alpha_setter_validation(bad):
         CbfSafetyFilter(1, alpha=bad)
 
 
-def test_alpha_setter_changes_the_constraint():
-    safe_filter = make_filter(1, 1.0)
+@pytest.mark.parametrize('solver', SOLVERS)
+def test_alpha_setter_changes_the_constraint(solver):
+    safe_filter = make_filter(1, 1.0, solver)
     safe_filter.alpha = 3.0
     assert safe_filter.alpha == 3.0
     result = safe_filter.filter([-1e-2, 0.0, 0.0], [1e-3], [[1.0, 0.0, 0.0]], [True])
@@ -495,9 +641,134 @@ def test_alpha_setter_changes_the_constraint():
         (dict(velocity_scale=math.nan), ValueError),
         (dict(check_tolerance=-1e-9), ValueError),
         (dict(check_tolerance=math.inf), ValueError),
+        (dict(solver='qpoases'), ValueError),
+        (dict(solver=None), ValueError),
+        (dict(issf_epsilon=0.0), ValueError),
+        (dict(issf_epsilon=-1.0), ValueError),
+        (dict(issf_epsilon=math.nan), ValueError),
+        (dict(issf_epsilon='1'), ValueError),
+        (dict(issf_epsilon=True), ValueError),
+        (dict(disturbance_margin=-1e-3), ValueError),
+        (dict(disturbance_margin=math.nan), ValueError),
+        (dict(disturbance_margin=math.inf), ValueError),
+        (dict(disturbance_margin=None), ValueError),
     ],
 )
 def test_constructor_validation(kwargs, error):
     arguments = dict(num_constraints=2, alpha=1.0) | kwargs
     with pytest.raises(error):
         CbfSafetyFilter(arguments.pop('num_constraints'), **arguments)
+
+
+def test_solver_names_parse():
+    assert SolverKind.parse('exact') is SolverKind.EXACT
+    assert SolverKind.parse(SolverKind.OSQP) is SolverKind.OSQP
+    with pytest.raises(ValueError, match='exact, osqp'):
+        SolverKind.parse('fast')
+    assert CbfSafetyFilter(1, alpha=1.0, solver='osqp').solver is SolverKind.OSQP
+
+
+# --- robust (ISSf) constraint ------------------------------------------------------------------
+
+EPSILONS = st.floats(100.0, 1e5)  # s/m: 1/epsilon from 10 mm/s down to 0.01 mm/s
+MARGINS = st.floats(0.0, 5e-3)  # m/s
+
+
+def robust_values(values, gradients, alpha, epsilon, margin):
+    """Barrier values whose plain bound -alpha h' equals the robust bound of (values, eps, d)."""
+    norms = np.linalg.norm(gradients, axis=1)
+    return np.asarray(values) - (norms**2 / epsilon + norms * margin) / alpha
+
+
+@pytest.mark.parametrize('solver', SOLVERS)
+@pytest.mark.parametrize('off', [dict(issf_epsilon=None, disturbance_margin=0.0),
+                                 dict(issf_epsilon=math.inf), dict(disturbance_margin=0.0)])
+def test_robust_terms_off_are_bitwise_the_plain_filter(solver, off):
+    plain, robust = make_filter(4, 0.7, solver), make_filter(4, 0.7, solver, **off)
+    for call in random_sequence(41, 4, 200):
+        a, b = plain.filter(*call), robust.filter(*call)
+        assert a.status is b.status
+        assert a.safe_velocity.tobytes() == b.safe_velocity.tobytes()
+        assert a.constraint_slack.tobytes() == b.constraint_slack.tobytes()
+
+
+@settings(max_examples=EXAMPLES, deadline=None)
+@given(problem=barrier_problems(), desired=st.tuples(*[speed_component] * 3), alpha=alphas,
+       epsilon=st.one_of(st.none(), EPSILONS), margin=MARGINS)
+def test_robust_filter_matches_the_shifted_reference(problem, desired, alpha, epsilon, margin):
+    _, _, values, gradients, active = problem
+    desired = np.array(desired)
+    shifted = robust_values(values, gradients, alpha, math.inf if epsilon is None else epsilon,
+                            margin)
+    reference = brute_force_qp(desired, shifted, gradients, active, alpha)
+    for solver in SOLVERS:
+        result = make_filter(len(values), alpha, solver, issf_epsilon=epsilon,
+                             disturbance_margin=margin).filter(desired, values, gradients, active)
+        # Slack, check and reference all refer to the robust bound (the shifted values).
+        check_against_reference(result, reference, shifted, gradients, active, alpha)
+
+
+@pytest.mark.parametrize('solver', SOLVERS)
+def test_robust_single_constraint_by_hand(solver):
+    # h = 1 mm, gradient +x, alpha = 2: plain v_x >= -2 mm/s; epsilon = 1000 s/m adds 1 mm/s;
+    # delta = 0.5 mm/s adds 0.5 mm/s.
+    args = ([-5e-3, 1e-3, 0.0], [1e-3], [[1.0, 0.0, 0.0]], [True])
+    for kwargs, bound in [(dict(issf_epsilon=1000.0), -1e-3),
+                          (dict(disturbance_margin=5e-4), -1.5e-3),
+                          (dict(issf_epsilon=1000.0, disturbance_margin=5e-4), -5e-4)]:
+        safe_filter = make_filter(1, 2.0, solver, **kwargs)
+        result = safe_filter.filter(*args)
+        assert result.status is FilterStatus.ACTIVE
+        np.testing.assert_allclose(result.safe_velocity, [bound, 1e-3, 0.0], rtol=0, atol=1e-18)
+    # -1.8 mm/s is safe for the plain filter but not for the robust one.
+    args = ([-1.8e-3, 0.0, 0.0], *args[1:])
+    assert make_filter(1, 2.0, solver).filter(*args).status is FilterStatus.NOMINAL
+    robust = make_filter(1, 2.0, solver, disturbance_margin=5e-4)
+    assert robust.issf_epsilon is None and robust.disturbance_margin == 5e-4
+    assert robust.filter(*args).status is FilterStatus.ACTIVE
+    assert make_filter(1, 2.0, solver, issf_epsilon=1000.0).issf_epsilon == 1000.0
+
+
+def closed_loop_min_barrier(safe_filter, *, delta, alpha, steps=3000, dt=1e-3):
+    """
+    Drive a velocity-controlled point at a sphere under the worst disturbance |d| = delta.
+
+    x' = v + d with d = -delta grad h (straight into the sphere) and a desired velocity of
+    5 mm/s towards its centre. h is convex, so h(x_{k+1}) >= h(x_k) + dt grad h . (v + d): the
+    discrete run is at least as safe as the continuous bound says.
+    """
+    del alpha  # the filter holds it
+    safe_set = SafeSet([BarrierSpec('tumor/t', ConstraintKind.TUMOR, (0.0, 0.0, 0.0), 3e-3)])
+    position = np.array([6e-3, 0.0, 0.0])
+    lowest = math.inf
+    for _ in range(steps):
+        values, gradients = safe_set.evaluate(position)
+        lowest = min(lowest, float(values[0]))
+        desired = -5e-3 * position / np.linalg.norm(position)
+        result = safe_filter.filter(desired, values, gradients, np.ones(1, dtype=bool))
+        assert result.status is FilterStatus.ACTIVE or result.status is FilterStatus.NOMINAL
+        position = position + dt * (result.safe_velocity - delta * gradients[0])
+    return lowest
+
+
+@pytest.mark.parametrize('solver', SOLVERS)
+def test_disturbance_margin_keeps_the_set_safe_under_the_worst_disturbance(solver):
+    alpha, delta = 2.0, 1e-3
+    plain = closed_loop_min_barrier(make_filter(1, alpha, solver), delta=delta, alpha=alpha)
+    # Without the margin the tip settles where grad h . v = -alpha h, i.e. h -> -delta / alpha.
+    assert plain < -0.9 * delta / alpha
+    robust = closed_loop_min_barrier(make_filter(1, alpha, solver, disturbance_margin=delta),
+                                     delta=delta, alpha=alpha)
+    assert robust >= 0.0
+
+
+@pytest.mark.parametrize('solver', SOLVERS)
+def test_issf_bounds_the_violation_by_epsilon_delta_squared(solver):
+    # ISSf (Kolathaya & Ames): h >= -epsilon delta^2 / (4 alpha), tight for epsilon = 2 / delta.
+    alpha, delta = 2.0, 1e-3
+    for epsilon in (2.0 / delta, 500.0, 5000.0):
+        lowest = closed_loop_min_barrier(make_filter(1, alpha, solver, issf_epsilon=epsilon),
+                                         delta=delta, alpha=alpha)
+        bound = -epsilon * delta**2 / (4 * alpha)
+        assert lowest >= bound - 1e-12, (epsilon, lowest, bound)
+        assert lowest > -delta / alpha  # strictly better than the plain filter

@@ -119,3 +119,40 @@ def test_sigint_to_esd_sim_leaves_a_whole_bag(tmp_path: Path) -> None:
     report = verify_bag(bag)
     assert report.safe
     assert report.samples > 100
+
+
+def test_sim_records_the_disturbance_and_matches_the_pure_sim(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Record --disturbance in the bag (verify reports it) and disturb as the pure sim does."""
+    import numpy as np
+
+    from esd_ros.bag_reader import iter_messages
+    from esd_ros.model.disturbance import parse_disturbance
+    from esd_ros.model.scenario import load_scenario
+    from esd_ros.model.sim import SimConfig, simulate
+
+    spec = 'torque=random:2e-5,2e-8,5e-9@5;noise=1e-7,1e-6;seed=3'
+    bag = tmp_path / 'disturbed'
+    assert esd_main(['sim', 'scenario1', '--duration', '0.5', '--disturbance', spec,
+                     '--bag', str(bag)]) == 0
+    assert 'disturbance (recorded by the plant): torque=random' in capsys.readouterr().out
+    report = verify_bag(bag)
+    assert report.disturbance == parse_disturbance(spec).to_spec()
+    assert report.disturbance_torque_bound == 2e-5
+    recorded = sorted(
+        ((m.header.stamp.sec * 10**9 + m.header.stamp.nanosec),
+         (m.pose.position.x, m.pose.position.y, m.pose.position.z))
+        for _, _, m in iter_messages(bag, {'/ee_pose'})
+    )
+    expected = simulate(load_scenario('scenario1'),
+                        SimConfig(duration=0.5, disturbance=parse_disturbance(spec)))
+    np.testing.assert_array_equal(np.array([p for _, p in recorded]), expected.tip_positions)
+
+
+def test_sim_rejects_a_bad_disturbance(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Exit 2 naming the bad part of --disturbance, before anything runs."""
+    assert esd_main(['sim', 'scenario1', '--disturbance', 'torque=wobble:1,2,3@1',
+                     '--bag', str(tmp_path / 'bag')]) == 2
+    assert 'wobble' in capsys.readouterr().err
+    assert not (tmp_path / 'bag').exists()

@@ -198,16 +198,19 @@ def test_recorder_process_closes_the_bag_on_signal(tmp_path: Path, context, sign
     executor.add_node(source)
     try:
         _spin_until(executor, lambda: publisher.get_subscription_count() > 0, 30.0)
+        # Publish until the recorder has flushed 50 to disk: the first messages may go out
+        # before its side of the reliable match is complete (volatile QoS drops those).
         message = PoseStamped()
-        for index in range(50):
-            fill_pose(message, index, (index * 1e-3, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
-            publisher.publish(message)
-        # Reliable delivery: wait until the recorder's flush has put them on disk.
         deadline = time.monotonic() + DEADLINE_S
         mcap = bag / 'bag.mcap'
+        published = 0
         while not (mcap.exists() and _recovered_messages(mcap.read_bytes()) >= 50):
             assert time.monotonic() < deadline, 'recorder did not receive the messages'
-            executor.spin_once(timeout_sec=0.05)
+            fill_pose(message, published, (published * 1e-3, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
+            publisher.publish(message)
+            published += 1
+            executor.spin_once(timeout_sec=0.01)
+        flushed = _recovered_messages(mcap.read_bytes())
         process.send_signal(signum)
         output, _ = process.communicate(timeout=DEADLINE_S)
     finally:
@@ -216,5 +219,6 @@ def test_recorder_process_closes_the_bag_on_signal(tmp_path: Path, context, sign
         executor.shutdown()
         source.destroy_node()
     assert process.returncode == 0, output
-    with AnyReader([bag]) as reader:
-        assert sum(conn.msgcount for conn in reader.connections) == 50
+    with AnyReader([bag]) as reader:  # a whole bag: metadata.yaml and the MCAP summary
+        recorded = sum(conn.msgcount for conn in reader.connections)
+    assert flushed <= recorded <= published

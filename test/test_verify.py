@@ -345,6 +345,7 @@ def test_json_has_every_section(tmp_path: Path, capsys: pytest.CaptureFixture[st
         'source', 'scenario', 'scenario_source', 'samples', 'duration', 'tolerance',
         'constraints', 'cuts', 'message_counts', 'alpha', 'alpha_source', 'tracking',
         'conservatism', 'completeness', 'warnings', 'safe', 'verdict', 'truncated',
+        'disturbance', 'disturbance_torque_bound',
     }
     assert set(verdict['constraints'][0]) == {
         'label', 'kind', 'enforced_samples', 'min_value', 'min_time', 'violations',

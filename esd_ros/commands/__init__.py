@@ -19,6 +19,8 @@ COMMAND_MODULES = (
     'replay',
     'plot',
     'sweep',
+    'robustness',
+    'bench',
 )
 
 

@@ -39,6 +39,7 @@ def command_sim(args: argparse.Namespace) -> int:
     """Run the whole node graph in one process, record the bag, print the verdict."""
     from esd_ros.bag_writer import BagPathError, check_bag_path
     from esd_ros.executors import ExecutorKind
+    from esd_ros.model.disturbance import DisturbanceSpecError, parse_disturbance
     from esd_ros.model.robot import EndoscopeRobot, UnreachableError
     from esd_ros.model.scenario import ScenarioError, load_scenario, resolve_scenario_path
     from esd_ros.nodes.common import RunMode
@@ -48,6 +49,11 @@ def command_sim(args: argparse.Namespace) -> int:
         effective = scenario.with_overrides(alpha=args.alpha, duration=args.duration)
     except ScenarioError as err:
         error(str(err))
+        return EXIT_BAD_INPUT
+    try:
+        disturbance = parse_disturbance(args.disturbance)
+    except DisturbanceSpecError as err:
+        error(f'--disturbance: {err}')
         return EXIT_BAD_INPUT
     try:
         EndoscopeRobot().inverse_kinematics(effective.start)
@@ -74,6 +80,8 @@ def command_sim(args: argparse.Namespace) -> int:
         duration=args.duration,
         alpha=args.alpha,
         log_level='info' if args.verbose else 'warn',
+        node_parameters={'endoscope_plant': {'disturbance': disturbance.to_spec()}}
+        if not disturbance.is_zero else {},
     )
     try:
         with InProcessGraph(options) as graph:
@@ -89,15 +97,22 @@ def command_sim(args: argparse.Namespace) -> int:
     print(
         f'{effective.name}: {result.ticks} ticks, {result.sim_seconds:.3f} s simulated in '
         f'{result.wall_seconds:.2f} s wall ({result.speed_factor:.2f} sim-s/wall-s, '
-        f'{options.executor.value} executor)'
+        f'{options.executor.value} executor, {options.mode.value})'
     )
+    for loop in result.loops:
+        print(
+            f'  {loop.node}: {loop.achieved_rate_hz:.0f} of {loop.rate_hz:g} Hz, '
+            f'{loop.late_share:.1%} late ticks, {loop.missed_periods} missed periods'
+        )
+    if result.loops:
+        print(f'  plant physics: every period integrated, {result.dropped_periods} dropped '
+              '(stalls of the process beyond its catch-up)')
     print(format_report(report))
     print(f'bag: {bag}')
     if result.interrupted:
         print('interrupted: the bag holds every message received until Ctrl-C')
         return EXIT_INTERRUPTED
     return report.exit_code
-
 
 
 def register(commands: argparse._SubParsersAction) -> None:
@@ -115,8 +130,9 @@ def register(commands: argparse._SubParsersAction) -> None:
     sim.add_argument('scenario', nargs='?', default=DEFAULT_SCENARIO,
                      help='scenario file or bundled name (scenario1..scenario4; default '
                      f'{DEFAULT_SCENARIO})')
-    sim.add_argument('--mode', choices=['lockstep'], default='lockstep',
-                     help='lockstep: simulated time, as fast as the graph runs (default)')
+    sim.add_argument('--mode', choices=['lockstep', 'realtime'], default='lockstep',
+                     help='lockstep: simulated time, as fast as the graph runs (default); '
+                     'realtime: fixed-rate timers on wall time for the duration')
     sim.add_argument('--duration', type=positive_float, default=None,
                      help="run length in s (default: the scenario's, or path time + 2 s)")
     sim.add_argument('--alpha', type=positive_float, default=None,
@@ -127,5 +143,8 @@ def register(commands: argparse._SubParsersAction) -> None:
                      help='plant rate in Hz (default 1000)')
     sim.add_argument('--executor', choices=['events', 'single'], default='events',
                      help='rclpy executor (default events, driven by spin_once)')
+    sim.add_argument('--disturbance', default='none',
+                     help="plant disturbance SPEC, e.g. 'torque=random:2e-5,2e-8,5e-9@5;seed=1' "
+                     '(esd_ros/model/disturbance.py); recorded in the bag')
     sim.add_argument('--verbose', action='store_true', help="show the nodes' info logs")
     sim.set_defaults(handler=command_sim)

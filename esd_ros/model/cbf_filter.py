@@ -3,14 +3,28 @@ CBF safety filter (paper eq. 23): the velocity closest to the desired one that k
 
 Every control tick solves::
 
-    v* = argmin ||v - v_d||^2   s.t.   grad h_i(x) . v >= -alpha h_i(x)   for every active i
+    v* = argmin ||v - v_d||^2   s.t.   grad h_i(x) . v >= b_i   for every active i
+    b_i = -alpha h_i(x)  [ + ||grad h_i||^2 / epsilon ]  [ + ||grad h_i|| delta ]
 
-with OSQP, refines the answer to the exact solution of the active set OSQP found (a KKT point,
-hence the unique optimum), and checks the result independently before it is returned. Whatever
-goes wrong, the output is a finite velocity: either one that satisfies every active constraint or
-zero (hold).
+The bracketed terms are off by default. ``issf_epsilon`` (epsilon, s/m) adds the input-to-state
+safety term of Kolathaya & Ames (IEEE L-CSS 2019): with a velocity disturbance d the closed loop
+keeps h >= -epsilon ||d||_inf^2 / (4 alpha); with ||grad h|| = 1 (every barrier here) the term is
+a constant 1/epsilon m/s of extra clearance rate. ``disturbance_margin`` (delta, m/s) makes the
+constraint robust to any velocity disturbance ||d|| <= delta: grad h . (v + d) >= -alpha h still.
 
-OSQP runs in the scaled variable ``z = v / velocity_scale``, cold-started, without polishing. When
+Two solvers (:class:`SolverKind`), both followed by the same independent constraint check:
+
+- ``EXACT`` (default): :mod:`esd_ros.model.qp_exact`, a closed-form dual active-set method on
+  Python floats, whose every answer carries a KKT certificate; when it has none (infeasible or
+  numerically degenerate problems) or its answer fails the check, OSQP answers instead.
+- ``OSQP``: OSQP, then the answer is refined to the exact solution of the active set OSQP found
+  (a KKT point, hence the unique optimum).
+
+Whatever goes wrong, the output is a finite velocity: either one that satisfies every active
+constraint or zero (hold).
+
+OSQP runs in the scaled variable ``z = v / velocity_scale``, cold-started from the same rho every
+tick (so the output depends on the current inputs only), without polishing. When
 it stops unconverged (iteration limit, typical of degenerate corners where several h ~ 0), its
 iterate is still used to guess the active set, but only a certified refinement is returned.
 
@@ -31,6 +45,8 @@ import numpy as np
 import osqp
 import scipy.sparse as sparse
 
+from esd_ros.model.qp_exact import QpStatus, solve_validated
+
 SPACE_DIM = 3  # the velocity is a 3-D Cartesian vector
 DEFAULT_VELOCITY_SCALE = 1e-3  # m/s: the controller works at mm/s
 DEFAULT_CHECK_TOLERANCE = 1e-9  # m/s: slack allowed by the independent constraint check
@@ -50,6 +66,11 @@ OSQP_WARM_STARTING = False
 # mode (0.6 used it by default), which would make the output depend on CPU load.
 OSQP_ADAPTIVE_RHO_ITERATIONS = 1
 OSQP_ADAPTIVE_RHO_INTERVAL = 25
+# Initial ADMM step (the OSQP default), restored before every solve: the adapted rho persists
+# between solves, which made ~1 in 1500 near-infeasible outcomes depend on the filter's history.
+# Restoring it (~3 us) makes the output a function of the current inputs and alpha only, so a
+# logged tick replays offline exactly.
+OSQP_RHO = 0.1
 # Polishing off: in OSQP 1.1.3 it prints 'Polishing not needed' to stdout even with
 # verbose=False, and the exact refinement below does its job better anyway.
 OSQP_POLISHING = False
@@ -58,6 +79,10 @@ OSQP_POLISHING = False
 # whose lower bound is active is <= 0; a row is also taken as active when its residual is tiny.
 DUAL_ACTIVE_THRESHOLD = 1e-6
 RESIDUAL_ACTIVE_THRESHOLD = 1e-6
+# Second try when OSQP stopped unconverged and nothing above certified: its iterate can still be
+# ~1e-5 off in degenerate corners (three rows tight at once, one of them duplicated), so rows
+# within this residual are tried as well. Only reached where the filter used to hold.
+UNCONVERGED_RESIDUAL_ACTIVE_THRESHOLD = 1e-3
 # Acceptance of the refined (exact) solution, relative to the largest of velocity_scale and the
 # velocities involved: multipliers and constraint residuals may be this negative from rounding
 # alone (near-degenerate states can have answers 1e4 times the desired speed).
@@ -71,6 +96,10 @@ MAX_INPUT_MAGNITUDE = 1e12
 
 # OSQP stopped before meeting its tolerances, without detecting infeasibility. Its iterate still
 # names the active set in the degenerate corners where ADMM converges slowly.
+# ndarray.min() without its Python-level wrapper (~0.4 us of the ~1 us it costs on 4 elements);
+# the same reduction, NaN-propagating.
+_minimum = np.minimum.reduce
+
 _UNCONVERGED_STATUSES = frozenset(
     (
         osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
@@ -78,6 +107,34 @@ _UNCONVERGED_STATUSES = frozenset(
         osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED,
     )
 )
+
+
+class SolverKind(enum.Enum):
+    """Which QP solver answers the filter's problem."""
+
+    EXACT = 'exact'  # closed-form dual active set (qp_exact); OSQP when it has no certificate
+    OSQP = 'osqp'  # OSQP plus exact refinement of its active set (the general path)
+
+    @classmethod
+    def parse(cls, value: SolverKind | str) -> SolverKind:
+        """
+        Return the solver kind named by a value.
+
+        :param value: A :class:`SolverKind` or its name ('exact', 'osqp').
+        :return: The kind.
+        :raises ValueError: Naming the accepted values.
+        """
+        if isinstance(value, cls):
+            return value
+        try:
+            return cls(value)
+        except ValueError as err:
+            accepted = ', '.join(kind.value for kind in cls)
+            raise ValueError(f'solver must be one of {accepted}, got {value!r}') from err
+
+
+# The default of the filter, the safety_filter node and the pure-numpy sim (one place).
+DEFAULT_SOLVER = SolverKind.EXACT
 
 
 class FilterStatus(enum.IntEnum):
@@ -97,26 +154,31 @@ class FilterResult:
 
     :param safe_velocity: The velocity to command (3,), m/s, always finite.
     :param status: What the filter did.
-    :param constraint_slack: ``grad_i . v + alpha h_i`` (m,), m/s, for active rows (>= 0 up to
-        the check tolerance when the status is ``NOMINAL`` or ``ACTIVE``), ``+inf`` for inactive
-        rows, all NaN when the status is ``INVALID_INPUT``.
-    :param solve_time_s: Wall time spent updating, solving and refining the QP this call, s;
-        0.0 when the solver was not called.
+    :param constraint_slack: ``grad_i . v - b_i`` (m,), m/s (``grad_i . v + alpha h_i`` when
+        the robust terms are off), for active rows (>= 0 up to the check tolerance when the
+        status is ``NOMINAL`` or ``ACTIVE``), ``+inf`` for inactive rows, all NaN when the status
+        is ``INVALID_INPUT``.
+    :param solve_time_s: Wall time spent solving (and refining or cross-checking) the QP this
+        call, s; 0.0 when the solver was not called.
+    :param solver: The solver whose answer was returned (for a hold: the last one asked);
+        ``None`` when no solver was called (``NOMINAL``, ``INVALID_INPUT``).
     """
 
     safe_velocity: np.ndarray
     status: FilterStatus
     constraint_slack: np.ndarray
     solve_time_s: float
+    solver: SolverKind | None = None
 
 
 class CbfSafetyFilter:
     """
     Minimum-deviation velocity filter for a fixed number of barrier constraints.
 
-    The OSQP problem is set up once with the dense m x 3 pattern of the constraint matrix; each
-    call only updates the cost vector, the lower bounds and the matrix values. Rows that are not
-    active get infinite bounds and zero coefficients.
+    The OSQP problem is set up once (also for the exact solver, whose fallback it is) with the
+    dense m x 3 pattern of the constraint matrix; each call only updates the cost vector, the
+    lower bounds and the matrix values. Rows that are not active get infinite bounds and zero
+    coefficients. The exact solver allocates nothing beyond a few small Python lists.
     """
 
     def __init__(
@@ -126,6 +188,9 @@ class CbfSafetyFilter:
         alpha: float,
         velocity_scale: float = DEFAULT_VELOCITY_SCALE,
         check_tolerance: float = DEFAULT_CHECK_TOLERANCE,
+        solver: SolverKind | str = DEFAULT_SOLVER,
+        issf_epsilon: float | None = None,
+        disturbance_margin: float = 0.0,
     ) -> None:
         """
         Set up the solver.
@@ -133,8 +198,14 @@ class CbfSafetyFilter:
         :param num_constraints: Number of barrier rows ``m`` (>= 0), fixed for this filter.
         :param alpha: Class-K gain of ``-alpha h``, 1/s, finite and > 0.
         :param velocity_scale: Typical speed, m/s; the QP is solved in ``v / velocity_scale`` so
-            that OSQP's tolerances are relative to it.
+            that OSQP's tolerances are relative to it (and it floors the exact solver's).
         :param check_tolerance: Violation allowed by the final constraint check, m/s, >= 0.
+        :param solver: ``SolverKind.EXACT`` (default; OSQP when it has no certified answer) or
+            ``SolverKind.OSQP``, or their names.
+        :param issf_epsilon: ISSf gain epsilon, s/m (= (m/s)^-1), > 0: adds
+            ``||grad h||^2 / epsilon`` (m/s) to every bound. ``None`` or ``inf``: off.
+        :param disturbance_margin: Bound delta of a velocity disturbance, m/s, finite and >= 0:
+            adds ``||grad h|| delta`` to every bound. 0: off.
         :raises TypeError: If ``num_constraints`` is not an integer.
         :raises ValueError: If a parameter is out of range.
         """
@@ -150,11 +221,28 @@ class CbfSafetyFilter:
             check_tolerance < 0
         ):
             raise ValueError(f'check_tolerance must be finite and >= 0, got {check_tolerance!r}')
+        self._solver_kind = SolverKind.parse(solver)
+        if issf_epsilon is not None and (
+            not _is_real(issf_epsilon) or not issf_epsilon > 0  # NaN fails too
+        ):
+            raise ValueError(f'issf_epsilon must be None or a number > 0, got {issf_epsilon!r}')
+        if not _is_real(disturbance_margin) or not math.isfinite(disturbance_margin) or (
+            disturbance_margin < 0
+        ):
+            raise ValueError(
+                f'disturbance_margin must be finite and >= 0, got {disturbance_margin!r}'
+            )
         self._m = int(num_constraints)
         self._alpha = 0.0
         self.alpha = alpha
         self._scale = float(velocity_scale)
         self._check_tolerance = float(check_tolerance)
+        self._issf_epsilon = None if issf_epsilon is None else float(issf_epsilon)
+        # 1/epsilon, m/s per unit ||grad h||^2; 0.0 (off) for None and inf.
+        self._issf_gain = 0.0 if self._issf_epsilon is None else 1.0 / self._issf_epsilon
+        self._disturbance_margin = float(disturbance_margin)
+        self._robust = self._issf_gain > 0.0 or self._disturbance_margin > 0.0
+        self._answered_by: SolverKind | None = None
 
         m = self._m
         self._zero_velocity = np.zeros(SPACE_DIM)
@@ -174,6 +262,21 @@ class CbfSafetyFilter:
     def num_constraints(self) -> int:
         """:return: The number of constraint rows ``m``."""
         return self._m
+
+    @property
+    def solver(self) -> SolverKind:
+        """:return: The solver asked first."""
+        return self._solver_kind
+
+    @property
+    def issf_epsilon(self) -> float | None:
+        """:return: ISSf gain epsilon, s/m, or ``None`` (off)."""
+        return self._issf_epsilon
+
+    @property
+    def disturbance_margin(self) -> float:
+        """:return: Velocity-disturbance bound delta, m/s (0: off)."""
+        return self._disturbance_margin
 
     @property
     def alpha(self) -> float:
@@ -218,34 +321,87 @@ class CbfSafetyFilter:
                 constraint_slack=self._nan_slack.copy(),
                 solve_time_s=0.0,
             )
-        desired, values, gradients, mask = inputs
-        bound = -self._alpha * values  # row i requires grad_i . v >= bound_i
+        desired, values, gradients, mask, rows, largest_gradient = inputs
+        # Row i requires grad_i . v >= bound_i.
+        bound = self._bounds(values, gradients) if self._robust else -self._alpha * values
         # Inactive rows get +inf slack, so a single min() decides (ndarray methods: np.all and
         # friends cost microseconds of wrapper overhead at 1 kHz).
-        slack = np.where(mask, gradients @ desired - bound, np.inf)
-        if self._m == 0 or slack.min() >= 0.0:
-            return FilterResult(
-                safe_velocity=desired,
-                status=FilterStatus.NOMINAL,
-                constraint_slack=slack,
-                solve_time_s=0.0,
-            )
+        slack = gradients @ desired
+        slack -= bound
+        if rows is not None:
+            slack[~mask] = np.inf
+        if self._m == 0 or _minimum(slack) >= 0.0:
+            # (safe_velocity, status, constraint_slack, solve_time_s): positional is ~0.3 us
+            # cheaper than keywords for a frozen dataclass.
+            return FilterResult(desired, FilterStatus.NOMINAL, slack, 0.0)
 
         start = time.perf_counter()
-        velocity = self._solve(desired, bound, gradients, mask)
+        self._answered_by = None
+        velocity = self._solve(desired, bound, gradients, mask, rows, largest_gradient)
+        slack = None if velocity is None else self._checked_slack(velocity, gradients, bound, rows,
+                                                                  mask)
+        if slack is None and self._answered_by is SolverKind.EXACT:
+            # A certified exact answer failed the independent check (not seen in testing): the
+            # general path gets the problem.
+            self._answered_by = SolverKind.OSQP
+            velocity = self._solve_osqp(desired, bound, gradients, mask)
+            slack = None if velocity is None else self._checked_slack(velocity, gradients, bound,
+                                                                      rows, mask)
         solve_time = time.perf_counter() - start
         if velocity is None:
             return self._hold(FilterStatus.HOLD_INFEASIBLE, bound, mask, solve_time)
-        # Independent check of whatever the solver path produced. NaN fails both comparisons.
-        slack = np.where(mask, gradients @ velocity - bound, np.inf)
-        if not (np.abs(velocity).max() < np.inf and slack.min() >= -self._check_tolerance):
+        if slack is None:
             return self._hold(FilterStatus.HOLD_CHECK_FAILED, bound, mask, solve_time)
-        return FilterResult(
-            safe_velocity=velocity,
-            status=FilterStatus.ACTIVE,
-            constraint_slack=slack,
-            solve_time_s=solve_time,
-        )
+        return FilterResult(velocity, FilterStatus.ACTIVE, slack, solve_time, self._answered_by)
+
+    def _bounds(self, values: np.ndarray, gradients: np.ndarray) -> np.ndarray:
+        """
+        Compute the lower bound of ``grad_i . v`` for every row.
+
+        :param values: ``h_i`` (m,), m.
+        :param gradients: ``grad h_i`` (m, 3).
+        :return: ``-alpha h_i [+ ||grad h_i||^2 / epsilon] [+ ||grad h_i|| delta]`` (m,), m/s;
+            exactly ``-alpha h`` when both robust terms are off.
+        """
+        bound = -self._alpha * values
+        if self._robust:
+            norm_squared = np.einsum('ij,ij->i', gradients, gradients)
+            if self._issf_gain > 0.0:
+                bound += self._issf_gain * norm_squared
+            if self._disturbance_margin > 0.0:
+                bound += self._disturbance_margin * np.sqrt(norm_squared)
+        return bound
+
+    def _checked_slack(
+        self,
+        velocity: np.ndarray,
+        gradients: np.ndarray,
+        bound: np.ndarray,
+        rows: list[int] | None,
+        mask: np.ndarray,
+    ) -> np.ndarray | None:
+        """
+        Check a solver's answer independently of the solver.
+
+        :param velocity: The answer (3,), m/s.
+        :param gradients: Constraint gradients (m, 3).
+        :param bound: Lower bounds (m,), m/s.
+        :param rows: ``None`` when every row is active, else the active rows.
+        :param mask: Active rows (m,).
+        :return: The slack ``grad_i . v - bound_i`` (``+inf`` for inactive rows) if the velocity
+            is finite and satisfies every active row to the check tolerance, else ``None``.
+        """
+        v0, v1, v2 = velocity.tolist()
+        if not (math.isfinite(v0) and math.isfinite(v1) and math.isfinite(v2)):
+            return None
+        slack = gradients @ velocity
+        slack -= bound
+        if rows is not None:
+            slack[~mask] = np.inf
+        # NaN fails the comparison, and min() propagates it.
+        if not _minimum(slack) >= -self._check_tolerance:
+            return None
+        return slack
 
     def _setup_solver(self, m: int) -> osqp.OSQP:
         """
@@ -275,6 +431,7 @@ class CbfSafetyFilter:
             eps_abs=OSQP_EPS_ABS,
             eps_rel=OSQP_EPS_REL,
             max_iter=OSQP_MAX_ITER,
+            rho=OSQP_RHO,
             warm_starting=OSQP_WARM_STARTING,
             polishing=OSQP_POLISHING,
             adaptive_rho=OSQP_ADAPTIVE_RHO_ITERATIONS,
@@ -283,6 +440,39 @@ class CbfSafetyFilter:
         return solver
 
     def _solve(
+        self,
+        desired: np.ndarray,
+        bound: np.ndarray,
+        gradients: np.ndarray,
+        mask: np.ndarray,
+        rows: list[int] | None,
+        largest_gradient: float,
+    ) -> np.ndarray | None:
+        """
+        Solve the QP with the configured solver (exact first, then OSQP if it has no answer).
+
+        Sets :attr:`_answered_by` to the solver whose answer is returned.
+
+        :param desired: Desired velocity (3,), m/s.
+        :param bound: Lower bound of ``grad_i . v`` (m,), m/s.
+        :param gradients: Constraint gradients (m, 3).
+        :param mask: Active rows (m,).
+        :param rows: ``None`` when every row is active, else the indices of the active rows.
+        :param largest_gradient: An upper bound of ``max |grad_ij|`` over all rows.
+        :return: The velocity (3,), m/s, not yet checked, or ``None`` (infeasible or failed).
+        """
+        if self._solver_kind is SolverKind.EXACT:
+            solution = solve_validated(
+                desired.tolist(), bound.tolist(), gradients.tolist(), rows, self._scale,
+                largest_gradient,
+            )
+            if solution.status is QpStatus.SOLVED:
+                self._answered_by = SolverKind.EXACT
+                return np.array(solution.velocity)
+        self._answered_by = SolverKind.OSQP
+        return self._solve_osqp(desired, bound, gradients, mask)
+
+    def _solve_osqp(
         self, desired: np.ndarray, bound: np.ndarray, gradients: np.ndarray, mask: np.ndarray
     ) -> np.ndarray | None:
         """
@@ -311,6 +501,7 @@ class CbfSafetyFilter:
         if not (np.abs(self._q).max() < infinity and np.abs(self._lower[mask]).max() < infinity):
             return None
         try:
+            solver.update_settings(rho=OSQP_RHO)
             solver.update(q=self._q, l=self._lower, Ax=self._ax)
             result = solver.solve(raise_error=False)
         except (ValueError, RuntimeError):
@@ -329,9 +520,15 @@ class CbfSafetyFilter:
         refined = self._refine(desired, bound, gradients, mask, np.flatnonzero(by_dual))
         if refined is not None:
             return refined
-        refined = self._refine_subsets(desired, bound, gradients, mask, z, by_dual)
+        refined = self._refine_subsets(desired, bound, gradients, mask, z, by_dual,
+                                       RESIDUAL_ACTIVE_THRESHOLD)
         if refined is not None:
             return refined
+        if not solved:
+            refined = self._refine_subsets(desired, bound, gradients, mask, z, by_dual,
+                                           UNCONVERGED_RESIDUAL_ACTIVE_THRESHOLD)
+            if refined is not None:
+                return refined
         return z * scale if solved else None
 
     def _refine_subsets(
@@ -342,6 +539,7 @@ class CbfSafetyFilter:
         mask: np.ndarray,
         z: np.ndarray,
         by_dual: np.ndarray,
+        residual_threshold: float,
     ) -> np.ndarray | None:
         """
         Refine from every small subset of the rows that look tight.
@@ -357,10 +555,11 @@ class CbfSafetyFilter:
         :param mask: Active rows (m,).
         :param z: OSQP's (scaled) answer (3,).
         :param by_dual: Rows OSQP's dual marks as tight (m,).
+        :param residual_threshold: Rows whose scaled residual is at most this are tried too.
         :return: The first certified refinement, or ``None``.
         """
         # Dual-based identification can also miss a tight row OSQP has not fully resolved yet.
-        by_residual = gradients @ z - self._lower <= RESIDUAL_ACTIVE_THRESHOLD
+        by_residual = gradients @ z - self._lower <= residual_threshold
         candidates = np.flatnonzero(mask & (by_dual | by_residual))
         if candidates.size > MAX_ENUMERATED_ROWS:
             return None  # too many subsets for one tick: OSQP's own answer has to do
@@ -438,11 +637,12 @@ class CbfSafetyFilter:
             status=status,
             constraint_slack=np.where(mask, -bound, np.inf),
             solve_time_s=solve_time,
+            solver=self._answered_by,
         )
 
     def _validated(
         self, desired_velocity: Any, barrier_values: Any, barrier_gradients: Any, active: Any
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[int] | None, float] | None:
         """
         Convert and check the inputs of :meth:`filter`.
 
@@ -450,16 +650,19 @@ class CbfSafetyFilter:
         :param barrier_values: Barrier values, expected (m,) finite.
         :param barrier_gradients: Barrier gradients, expected (m, 3) finite.
         :param active: Active mask, expected (m,) of dtype bool.
-        :return: Float64 copies (and the mask) if everything is valid (finite and at most
-            :data:`MAX_INPUT_MAGNITUDE` in magnitude), else ``None``.
+        :return: Float64 copies (and the mask), ``None`` if every row is active or else the list
+            of active rows, and an upper bound of every ``|gradient component|``, if everything
+            is valid (finite and at most :data:`MAX_INPUT_MAGNITUDE` in magnitude), else
+            ``None``.
         """
         m = self._m
         try:
-            # Copies: the caller may reuse its buffers, and NOMINAL returns `desired` itself.
+            # A copy: the caller may reuse its buffer, and NOMINAL returns `desired` itself. The
+            # others are only read (every result array is computed anew).
             desired = np.array(desired_velocity, dtype=np.float64)
-            values = np.array(barrier_values, dtype=np.float64)
-            gradients = np.array(barrier_gradients, dtype=np.float64)
-            mask = np.array(active)
+            values = np.asarray(barrier_values, dtype=np.float64)
+            gradients = np.asarray(barrier_gradients, dtype=np.float64)
+            mask = np.asarray(active)
         except (TypeError, ValueError, OverflowError):
             return None
         if (
@@ -470,14 +673,30 @@ class CbfSafetyFilter:
             or (mask.dtype != np.bool_ and m > 0)  # [] is float64, and fine when m == 0
         ):
             return None
-        # `abs(nan) <= limit` is false, so this rejects NaN and inf as well as absurd values
-        # (max() propagates NaN). Empty arrays (m == 0) have no maximum and are skipped.
+        # Checked on Python lists with C-level functions (every numpy reduction costs ~1 us).
+        # The Euclidean norm of a list bounds each |element|, and is NaN or inf when one is not
+        # finite (math.hypot neither overflows nor underflows): a norm within half the limit
+        # accepts at once; otherwise the per-element test decides (only absurd or non-finite
+        # inputs get there). There max/min may skip a NaN, depending on its position, but the
+        # sum of numbers within the limit is NaN exactly when one of them is.
+        components = gradients.ravel().tolist()
+        head = desired.tolist() + values.tolist()
+        largest_gradient = math.hypot(*components)  # >= every |gradient component|
         limit = MAX_INPUT_MAGNITUDE
-        if not np.abs(desired).max() <= limit or (
-            m > 0 and not (np.abs(values).max() <= limit and np.abs(gradients).max() <= limit)
-        ):
-            return None
-        return desired, values, gradients, mask.astype(np.bool_, copy=False)
+        if not (largest_gradient <= 0.5 * limit and math.hypot(*head) <= 0.5 * limit):
+            numbers = head + components
+            if not (max(numbers) <= limit and min(numbers) >= -limit
+                    and not math.isnan(sum(numbers))):
+                return None
+            largest_gradient = max(map(abs, components), default=0.0)
+        rows = None
+        if m > 0:
+            flags = mask.tolist()
+            if not all(flags):
+                rows = [index for index, flag in enumerate(flags) if flag]
+        else:
+            mask = mask.astype(np.bool_)  # [] is float64
+        return desired, values, gradients, mask, rows, largest_gradient
 
 
 def _is_real(value: Any) -> bool:

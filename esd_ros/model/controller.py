@@ -15,6 +15,9 @@ import numpy as np
 from esd_ros.model.robot import EndoscopeRobot
 
 JOINT_COUNT = 3
+# det J = r lend cos(theta2) cos(theta3) (m^2): ~4.6e-4 in the cutting workspace, ~1e-5 at the
+# joint limits; below this the Jacobian is treated as singular (pseudo-inverse).
+SINGULAR_DETERMINANT = 1e-9
 # Per-joint gains [N s/m, N m s/rad, N m s/rad]: about 200 1/s times the diagonal of M(q) in the
 # cutting workspace, so the velocity loop converges at lambda ~ 130..400 1/s (eigenvalues of
 # M^-1 kd there), far above any alpha the scenarios use (Theorem 3 needs lambda > alpha) and
@@ -72,5 +75,10 @@ class VelocityController:
         """
         jacobian = self._robot.jacobian(q)
         velocity_error = jacobian @ np.asarray(qd, dtype=float) - safe_velocity
-        joint_error = np.linalg.pinv(jacobian) @ velocity_error
+        # J is square: where it is well conditioned J^+ e = J^-1 e, and solving is ~6x cheaper
+        # than the SVD behind pinv on this 1 kHz path; near a singularity keep the pseudo-inverse.
+        if abs(np.linalg.det(jacobian)) > SINGULAR_DETERMINANT:
+            joint_error = np.linalg.solve(jacobian, velocity_error)
+        else:
+            joint_error = np.linalg.pinv(jacobian) @ velocity_error
         return -self._kd * joint_error

@@ -2,7 +2,8 @@
 The closed loop in pure numpy, step by step, calling exactly what the nodes call.
 
 Per tick k, in the node graph's order: the plant's state at t_k -> planner (desired velocity) ->
-safety filter (safe set, activation, QP) -> velocity controller (effort) -> plant step to k+1.
+safety filter (safe set, activation, QP) -> velocity controller (effort, joint limiter) -> plant
+step to k+1 (with the joint limits, esd_ros/model/limits.py).
 The node graph and this loop produce the same floats (the tests compare them).
 """
 
@@ -13,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from esd_ros.model.cbf_filter import CbfSafetyFilter, FilterStatus
+from esd_ros.model.cbf_filter import DEFAULT_SOLVER, CbfSafetyFilter, FilterStatus, SolverKind
 from esd_ros.model.controller import DEFAULT_KD, VelocityController
 from esd_ros.model.defaults import (
     DEFAULT_ALPHA,
@@ -22,9 +23,9 @@ from esd_ros.model.defaults import (
     DEFAULT_VELOCITY_SCALE,
 )
 from esd_ros.model.disturbance import Disturbance, DisturbanceSpec
+from esd_ros.model.limits import JointLimitedRobot, guard_effort
 from esd_ros.model.planner import DEFAULT_KP, CutPlanner
 from esd_ros.model.plant import EndoscopePlant
-from esd_ros.model.robot import EndoscopeRobot
 from esd_ros.model.safe_set import ConstraintActivation, SafeSet
 from esd_ros.model.scenario import Scenario
 from esd_ros.model.timebase import period_ns, seconds, tick_count
@@ -40,6 +41,9 @@ class SimConfig:
     velocity_scale: float = DEFAULT_VELOCITY_SCALE
     check_tolerance: float = DEFAULT_CHECK_TOLERANCE
     disturbance: DisturbanceSpec | None = None  # None: the nominal plant
+    solver: SolverKind = DEFAULT_SOLVER  # the safety_filter node's default too
+    issf_epsilon: float | None = None  # s/m; None: no ISSf term (CbfSafetyFilter)
+    disturbance_margin: float = 0.0  # m/s; 0: no robust margin (CbfSafetyFilter)
 
 
 @dataclass(frozen=True)
@@ -87,7 +91,7 @@ def simulate(scenario: Scenario, config: SimConfig | None = None) -> SimTrajecto
     :return: the trajectory, one row per plant tick.
     """
     config = config or SimConfig()
-    robot = EndoscopeRobot()
+    robot = JointLimitedRobot()  # the plant's hard stops, velocity and effort limits
     planner = CutPlanner(scenario, kp=config.kp)
     safe_set = SafeSet.from_scenario(scenario)
     activation = ConstraintActivation(safe_set)
@@ -96,6 +100,9 @@ def simulate(scenario: Scenario, config: SimConfig | None = None) -> SimTrajecto
         alpha=effective_alpha(scenario, config.alpha),
         velocity_scale=config.velocity_scale,
         check_tolerance=config.check_tolerance,
+        solver=config.solver,
+        issf_epsilon=config.issf_epsilon,
+        disturbance_margin=config.disturbance_margin,
     )
     controller = VelocityController(robot, config.kd)
     tick_period_ns = period_ns(config.rate_hz)
@@ -123,8 +130,12 @@ def simulate(scenario: Scenario, config: SimConfig | None = None) -> SimTrajecto
         )
         values, gradients = safe_set.evaluate(position)
         result = cbf.filter(desired, values, gradients, activation.update(values))
-        effort = controller.effort(state.joint_positions, state.joint_velocities,
-                                   result.safe_velocity)
+        effort, _ = guard_effort(
+            state.joint_positions, state.joint_velocities,
+            controller.effort(state.joint_positions, state.joint_velocities,
+                              result.safe_velocity),
+            robot.limits,
+        )
         time_ns[tick] = state.time_ns
         for name, value in (
             ('q', state.joint_positions), ('qd', state.joint_velocities), ('x', position),

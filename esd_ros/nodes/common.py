@@ -1,9 +1,32 @@
-"""What every esd_ros node shares: run modes, parameter declaration, diagnostics and main()."""
+"""
+What every esd_ros node shares: run modes, parameters, realtime timers, watchdogs, diagnostics.
+
+Realtime mode (the default of a node run alone): every node computes on a fixed-rate timer of
+its node clock from the latest sample of each input, never waiting for one. The timers sit on
+one grid of the clock (tick ``k`` of a node at ``k * period + phase * period`` since the clock's
+epoch), so ticks never drift and the stages of one period run in the causal order of their
+phases: endoscope_plant at 0 (steps with the command it holds, publishes the state of t_k),
+planner at 0.25, safety_filter at 0.5, velocity_controller at 0.75 of the period, and the next
+plant tick applies that command. One period from a measurement to the effort acting on it, as
+in the lockstep graph plus the one tick a computation takes; in an arbitrary timer order the
+chain pose -> planner -> filter -> controller -> plant could take up to four periods, and the
+velocity loop (joint state -> controller -> plant) two: at its rate of up to 400 1/s (0.4 per
+1 kHz tick) the loop's pole radius is 0.63 with one period of delay, 0.88 with two. A stage
+whose input is late uses the previous sample (one period more). Every input's age is checked
+on every tick (see :class:`LatestInput`): one older than ``input_timeout``, or a rejected one,
+gives the node's safe output (zero velocity, zero effort) until a fresh valid one arrives.
+
+Lockstep mode: no timers; every node computes on the topic events of the tick (plant state ->
+planner -> filter -> controller -> plant), as the pure-numpy loop does.
+"""
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 import enum
+import inspect
+import math
 import sys
 from typing import Any
 
@@ -13,26 +36,50 @@ from rcl_interfaces.msg import (
     IntegerRange,
     ParameterDescriptor,
     ParameterType,
+    SetParametersResult,
 )
 import rclpy
+from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
+from rclpy.impl.implementation_singleton import rclpy_implementation
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 
 from esd_ros.executors import ExecutorKind, make_executor
 from esd_ros.exit_codes import EXIT_BAD_INPUT, EXIT_SAFE
-from esd_ros.messages import set_stamp
+from esd_ros.messages import InvalidMessageError, Rejection, set_stamp
+from esd_ros.model.cbf_filter import FilterStatus
+from esd_ros.model.defaults import DEFAULT_RATE_HZ
 from esd_ros.model.scenario import ScenarioError
-from esd_ros.topics import DIAGNOSTICS, topic_qos
+from esd_ros.model.timebase import NANOSECONDS_PER_SECOND, period_ns
+from esd_ros.topics import DIAGNOSTICS, publisher_qos
 
+RCLError = rclpy_implementation.RCLError
 DEFAULT_SCENARIO = 'scenario3'
 DEFAULT_DIAGNOSTICS_PERIOD_S = 1.0
+DEFAULT_INPUT_TIMEOUT_S = 0.05   # s: an input older than this is stale (fail-closed output)
+MAX_INPUT_TIMEOUT_S = 10.0
 MAX_GAIN = 1000.0    # 1/s, upper end of the gain parameter ranges
+MAX_RATE_HZ = 100000.0
 SPIN_TIMEOUT_S = 0.1
+# A tick that starts more than this fraction of a period after its slot is late.
+LATE_TICK_FRACTION = 0.5
+# The timer's grid is re-aligned when its next call is off the phase by more than this (the
+# clock is read around the measurement, so the tolerance also covers the reading's own time),
+# checked at the start and then every ALIGNMENT_CHECK_TICKS ticks (only a clock jump moves it).
+ALIGNMENT_TOLERANCE_NS = 10_000
+ALIGNMENT_CHECK_TICKS = 1000
+
+# Default timer phases (fraction of the period): the causal order of one realtime period.
+PLANT_PHASE = 0.0
+PLANNER_PHASE = 0.25
+FILTER_PHASE = 0.5
+CONTROLLER_PHASE = 0.75
 
 
 class RunMode(enum.Enum):
     LOCKSTEP = 'lockstep'  # simulated time: the plant steps when this tick's command arrived
-    REALTIME = 'realtime'  # wall-clock timers at the configured rates
+    REALTIME = 'realtime'  # fixed-rate timers on the node clock
 
     @classmethod
     def parse(cls, text: str) -> RunMode:
@@ -50,12 +97,54 @@ class RunMode(enum.Enum):
             raise ValueError(f'mode must be one of {accepted}, got {text!r}') from err
 
 
+class FilterNodeStatus(enum.IntEnum):
+    """
+    The safety_filter node's status on /diagnostics.
+
+    The model's :class:`FilterStatus` (same names and values) plus the node's watchdog status.
+    """
+
+    NOMINAL = FilterStatus.NOMINAL
+    ACTIVE = FilterStatus.ACTIVE
+    HOLD_INFEASIBLE = FilterStatus.HOLD_INFEASIBLE
+    HOLD_CHECK_FAILED = FilterStatus.HOLD_CHECK_FAILED
+    INVALID_INPUT = FilterStatus.INVALID_INPUT
+    STALE_INPUT = 5  # /ee_pose or /desired_twist older than input_timeout: zero velocity
+
+    @classmethod
+    def of(cls, status: FilterStatus) -> FilterNodeStatus:
+        """
+        Map a model status to the node status of the same name.
+
+        :param status: the model's status.
+        :return: the node status.
+        """
+        return cls(int(status))
+
+
+HOLD_STATUSES = frozenset((
+    FilterNodeStatus.HOLD_INFEASIBLE,
+    FilterNodeStatus.HOLD_CHECK_FAILED,
+    FilterNodeStatus.INVALID_INPUT,
+    FilterNodeStatus.STALE_INPUT,
+))
+
+
 _PARAMETER_TYPES = {
     bool: ParameterType.PARAMETER_BOOL,
     int: ParameterType.PARAMETER_INTEGER,
     float: ParameterType.PARAMETER_DOUBLE,
     str: ParameterType.PARAMETER_STRING,
 }
+_ARRAY_TYPES = {
+    float: ParameterType.PARAMETER_DOUBLE_ARRAY,
+    int: ParameterType.PARAMETER_INTEGER_ARRAY,
+    str: ParameterType.PARAMETER_STRING_ARRAY,
+    bool: ParameterType.PARAMETER_BOOL_ARRAY,
+}
+
+# A validator returns None for an acceptable value, else the reason it is rejected.
+Validator = Callable[[Any], 'str | None']
 
 
 def declare(
@@ -91,12 +180,7 @@ def declare(
         additional_constraints=f'unit: {unit}' if unit else '',
     )
     if array_of is not None:
-        descriptor.type = {
-            float: ParameterType.PARAMETER_DOUBLE_ARRAY,
-            int: ParameterType.PARAMETER_INTEGER_ARRAY,
-            str: ParameterType.PARAMETER_STRING_ARRAY,
-            bool: ParameterType.PARAMETER_BOOL_ARRAY,
-        }[array_of]
+        descriptor.type = _ARRAY_TYPES[array_of]
     else:
         descriptor.type = _PARAMETER_TYPES[type(default)]
     if low is not None and high is not None:
@@ -109,6 +193,504 @@ def declare(
                 IntegerRange(from_value=int(low), to_value=int(high), step=1)
             ]
     return node.declare_parameter(name, default, descriptor).value
+
+
+def in_range(low: float, high: float) -> Validator:
+    """
+    Make a validator of a finite number (or every element of an array) in [low, high].
+
+    rclpy checks a descriptor's range for scalars only; this covers arrays (and NaN) too.
+
+    :param low: inclusive lower bound.
+    :param high: inclusive upper bound.
+    :return: the validator.
+    """
+    def validate(value: Any) -> str | None:
+        values = list(value) if isinstance(value, list | tuple) or hasattr(value, 'tolist') \
+            else [value]
+        for item in values:
+            if not (isinstance(item, int | float) and math.isfinite(item)
+                    and low <= item <= high):
+                return f'must be finite and in [{low:g}, {high:g}], got {list(values)}'
+        return None
+
+    return validate
+
+
+class ParameterGuard:
+    """
+    Validate every parameter set of a node (on-set callback) and apply the accepted ones.
+
+    Registered before the node declares its parameters, so a bad override (``-p alpha:=-1``) is
+    refused at start with the same reason a runtime ``ros2 param set`` gets. Appliers run in
+    the post-set callback, i.e. in the executor between two ticks: a tick sees either the old
+    or the new value, never half of a change, and the next tick uses the new one.
+    """
+
+    def __init__(self, node: Node) -> None:
+        """
+        Register the callbacks.
+
+        :param node: the node whose parameters are guarded.
+        """
+        self._node = node
+        self._validators: dict[str, Validator] = {}
+        self._appliers: dict[str, Callable[[Any], None]] = {}
+        self._active = False
+        self.rejected = 0
+        self.applied = 0
+        node.add_on_set_parameters_callback(self._on_set)
+        node.add_post_set_parameters_callback(self._post_set)
+
+    def validate(self, name: str, validator: Validator) -> None:
+        """
+        Check every value of a parameter (call before declaring it).
+
+        :param name: the parameter.
+        :param validator: returns None or the reason a value is rejected.
+        """
+        self._validators[name] = validator
+
+    def apply(self, name: str, applier: Callable[[Any], None]) -> None:
+        """
+        Apply accepted runtime changes of a parameter.
+
+        :param name: the parameter (not read-only).
+        :param applier: takes the new value into the node's model objects.
+        """
+        self._appliers[name] = applier
+
+    def activate(self) -> None:
+        """Start applying changes (call once the node's model objects exist)."""
+        self._active = True
+
+    def _on_set(self, parameters: list[Parameter]) -> SetParametersResult:
+        for parameter in parameters:
+            validator = self._validators.get(parameter.name)
+            reason = validator(parameter.value) if validator is not None else None
+            if reason is not None:
+                self.rejected += 1
+                message = f'{self._node.get_name()}: parameter {parameter.name}: {reason}'
+                if self._active:
+                    self._node.get_logger().warning(f'rejected: {message}')
+                return SetParametersResult(successful=False, reason=message)
+        return SetParametersResult(successful=True)
+
+    def _post_set(self, parameters: list[Parameter]) -> None:
+        if not self._active:
+            return
+        for parameter in parameters:
+            applier = self._appliers.get(parameter.name)
+            if applier is not None:
+                applier(parameter.value)
+                self.applied += 1
+                self._node.get_logger().info(f'{parameter.name} set to {parameter.value}')
+
+
+@dataclass(frozen=True)
+class LoopSettings:
+    """The run-mode parameters every node declares."""
+
+    mode: RunMode
+    rate_hz: float
+    period_ns: int
+    phase: float
+    input_timeout_ns: int
+    autostart: bool
+    diagnostics_period_s: float
+
+    @property
+    def realtime(self) -> bool:
+        """:return: whether the node runs on its timer."""
+        return self.mode is RunMode.REALTIME
+
+
+def declare_loop_settings(
+    node: Node,
+    guard: ParameterGuard,
+    *,
+    phase: float,
+    rate_description: str,
+    autostart_description: str = 'Realtime: start the timer at once (the in-process graph '
+                                 'starts it itself once the graph is connected)',
+) -> LoopSettings:
+    """
+    Declare mode, rate_hz, phase, input_timeout, autostart and diagnostics_period.
+
+    :param node: the node.
+    :param guard: its parameter guard.
+    :param phase: the default phase of its timer (fraction of the period).
+    :param rate_description: what its rate is.
+    :param autostart_description: what autostart means for it.
+    :return: the settings.
+    :raises ValueError: for a rate that is not a whole number of nanoseconds.
+    """
+    mode = RunMode.parse(declare(
+        node, 'mode', RunMode.REALTIME.value,
+        'realtime (fixed-rate timers on the node clock) or lockstep (simulated time, driven '
+        'by the topic events of each plant tick)', read_only=True,
+    ))
+    guard.validate('rate_hz', in_range(1.0, MAX_RATE_HZ))
+    rate_hz = declare(node, 'rate_hz', DEFAULT_RATE_HZ, rate_description, unit='Hz',
+                      low=1.0, high=MAX_RATE_HZ, read_only=True)
+    phase = declare(
+        node, 'phase', phase,
+        'Realtime: where in each period the timer ticks (fraction of the period); the '
+        'defaults order one period as plant 0, planner 0.25, filter 0.5, controller 0.75',
+        low=0.0, high=0.999, read_only=True,
+    )
+    guard.validate('input_timeout', in_range(1e-4, MAX_INPUT_TIMEOUT_S))
+    input_timeout = declare(
+        node, 'input_timeout', DEFAULT_INPUT_TIMEOUT_S,
+        'Realtime watchdog: an input older than this (node clock) gives the safe output '
+        '(zero velocity / zero effort)', unit='s', low=1e-4, high=MAX_INPUT_TIMEOUT_S,
+        read_only=True,
+    )
+    autostart = declare(node, 'autostart', True, autostart_description, read_only=True)
+    guard.validate('diagnostics_period', in_range(0.01, 3600.0))
+    diagnostics_period = declare(
+        node, 'diagnostics_period', DEFAULT_DIAGNOSTICS_PERIOD_S,
+        'Minimum time between /diagnostics reports (runtime: from the next report)', unit='s',
+        low=0.01, high=3600.0,
+    )
+    return LoopSettings(
+        mode=mode,
+        rate_hz=rate_hz,
+        period_ns=period_ns(rate_hz),
+        phase=phase,
+        input_timeout_ns=round(input_timeout * NANOSECONDS_PER_SECOND),
+        autostart=autostart,
+        diagnostics_period_s=diagnostics_period,
+    )
+
+
+class TickMonitor:
+    """Achieved rate and late ticks of a fixed-rate loop, measured on its clock."""
+
+    def __init__(self, period_ns: int, offset_ns: int) -> None:
+        """
+        Watch a loop whose tick k is due at ``k * period + offset`` of its clock.
+
+        :param period_ns: the period (ns).
+        :param offset_ns: the grid's offset from the clock's epoch (ns).
+        """
+        self.period_ns = period_ns
+        self.offset_ns = offset_ns
+        self._late_ns = int(LATE_TICK_FRACTION * period_ns)
+        self.ticks = 0
+        self.late_ticks = 0
+        self.missed_periods = 0
+        self.max_lateness_ns = 0
+        self._last_slot: int | None = None
+        self._window_start_ns: int | None = None
+        self._window_ticks = 0
+        self._window_max_lateness_ns = 0
+
+    def tick(self, now_ns: int) -> None:
+        """
+        Record a tick.
+
+        A tick is due in the slot after the previous tick's; it is late when it starts more
+        than LATE_TICK_FRACTION of a period after that slot began (so the tick that ends a run
+        of missed periods is late by all of them).
+
+        :param now_ns: when its callback started (clock ns).
+        """
+        slot = (now_ns - self.offset_ns) // self.period_ns
+        due = slot if self._last_slot is None else self._last_slot + 1
+        if slot > due:
+            self.missed_periods += slot - due
+        self._last_slot = max(slot, due - 1)
+        lateness = now_ns - (self.offset_ns + due * self.period_ns)
+        self.ticks += 1
+        if lateness > self._late_ns:
+            self.late_ticks += 1
+        if lateness > self._window_max_lateness_ns:
+            self._window_max_lateness_ns = lateness
+        if self._window_start_ns is None:
+            self._window_start_ns = now_ns
+        self._window_ticks += 1
+
+    @property
+    def late_share(self) -> float:
+        """:return: late ticks over all ticks (0 before the first)."""
+        return self.late_ticks / self.ticks if self.ticks else 0.0
+
+    def report(self, now_ns: int) -> dict[str, Any]:
+        """
+        Summarise, and start a new measurement window.
+
+        :param now_ns: now (clock ns).
+        :return: achieved rate over the window, late ticks, missed periods, worst lateness.
+        """
+        window_s = 0.0
+        if self._window_start_ns is not None:
+            window_s = (now_ns - self._window_start_ns) / NANOSECONDS_PER_SECOND
+        rate = (self._window_ticks - 1) / window_s if window_s > 0.0 else 0.0
+        self.max_lateness_ns = max(self.max_lateness_ns, self._window_max_lateness_ns)
+        values = {
+            'achieved_rate_hz': f'{rate:.1f}',
+            'ticks': self.ticks,
+            'late_ticks': self.late_ticks,
+            'late_share': f'{self.late_share:.4f}',
+            'missed_periods': self.missed_periods,
+            'max_lateness_us': f'{self._window_max_lateness_ns / 1e3:.0f}',
+        }
+        self._window_start_ns = now_ns
+        self._window_ticks = 1
+        self._window_max_lateness_ns = 0
+        return values
+
+
+class FixedRateTimer:
+    """
+    A timer of the node clock at a fixed rate, on the clock's grid ``k * period + phase``.
+
+    The rcl timer advances its next call by exactly one period (skipping missed ones), so it
+    does not drift. It starts anywhere; its first callback shifts it onto the grid by making one
+    period shorter (rcl computes the next call from the scheduled one, not the actual one, so
+    the shift is exact whatever the callback latency), and every ALIGNMENT_CHECK_TICKS ticks it
+    checks it is still there (only a clock jump moves it). rclpy timers have no phase of their
+    own: without this, the phases of the stages would be their creation times.
+    """
+
+    def __init__(
+        self,
+        node: Node,
+        period_ns: int,
+        phase: float,
+        callback: Callable[[int], None],
+    ) -> None:
+        """
+        Prepare the timer (nothing ticks before :meth:`start`).
+
+        :param node: the node (its clock and executor run the timer).
+        :param period_ns: the period (ns).
+        :param phase: where in the period it ticks (fraction, [0, 1)).
+        :param callback: called with the node-clock time (ns) of each tick.
+        """
+        self._node = node
+        self._clock = node.get_clock()
+        self.period_ns = period_ns
+        self.offset_ns = round(phase * period_ns) % period_ns
+        self._callback = callback
+        self._timer = None
+        self._shifted = False
+        self._next_on_grid = False
+        self._ticks_to_check = 0
+        self.monitor = TickMonitor(period_ns, self.offset_ns)
+
+    @property
+    def running(self) -> bool:
+        """:return: whether it ticks."""
+        return self._timer is not None
+
+    def start(self) -> None:
+        """Start ticking (idempotent)."""
+        if self._timer is None:
+            self._shifted = False
+            self._next_on_grid = False
+            self._ticks_to_check = 0
+            on_timer = self._on_timer
+
+            def callback() -> None:
+                on_timer()
+
+            # rclpy inspects a timer callback's signature on every call (for a TimerInfo
+            # argument): ~17 us for a bound method, ~2 us for a function that carries it.
+            callback.__signature__ = inspect.Signature()
+            self._timer = self._node.create_timer(
+                self.period_ns / NANOSECONDS_PER_SECOND, callback
+            )
+
+    def stop(self) -> None:
+        """Stop ticking (idempotent)."""
+        if self._timer is not None:
+            self._timer.cancel()
+            self._node.destroy_timer(self._timer)
+            self._timer = None
+
+    def _on_timer(self) -> None:
+        now_ns = self._clock.now().nanoseconds
+        on_grid = self._next_on_grid
+        self._next_on_grid = self._align(now_ns)
+        if on_grid:  # the ticks before the timer is on its grid are not judged late
+            self.monitor.tick(now_ns)
+        self._callback(now_ns)
+
+    def _align(self, now_ns: int) -> bool:
+        """
+        Keep the next calls on the grid.
+
+        :param now_ns: now (clock ns).
+        :return: whether the next call is on the grid.
+        """
+        timer = self._timer
+        if self._shifted:
+            # rcl has scheduled the next call with the shifted period: back to the normal one.
+            timer.timer_period_ns = self.period_ns
+            self._shifted = False
+            self._ticks_to_check = 0
+            return True
+        if self._ticks_to_check > 0:
+            self._ticks_to_check -= 1
+            return True
+        self._ticks_to_check = ALIGNMENT_CHECK_TICKS
+        # The next call lies between the two readings plus the time until it.
+        before = self._clock.now().nanoseconds
+        until = timer.time_until_next_call()
+        after = self._clock.now().nanoseconds
+        if until is None:
+            return False
+        error = ((before + after) // 2 + until - self.offset_ns) % self.period_ns
+        tolerance = max(ALIGNMENT_TOLERANCE_NS, after - before)
+        if tolerance < error < self.period_ns - tolerance:
+            # rcl schedules the call after next one period after the next one: make that one
+            # period (period - error) long once, and it falls on the grid.
+            timer.timer_period_ns = self.period_ns - error
+            self._shifted = True
+            return False
+        return True
+
+
+class InputState(enum.Enum):
+    FRESH = 'fresh'
+    MISSING = 'missing'    # nothing valid received yet
+    STALE = 'stale'        # older than the input timeout
+    INVALID = 'invalid'    # the latest message was rejected
+
+
+class LatestInput:
+    """The latest valid sample of one input, its stamp and its rejections (a watchdog slot)."""
+
+    __slots__ = ('topic', 'value', 'stamp_ns', 'invalid', 'received')
+
+    def __init__(self, topic: str) -> None:
+        """
+        Create an empty slot.
+
+        :param topic: the input's topic.
+        """
+        self.topic = topic
+        self.value: Any = None
+        self.stamp_ns = 0
+        self.invalid = False
+        self.received = 0
+
+    def set(self, value: Any, stamp_ns: int) -> None:
+        """
+        Hold a valid sample.
+
+        :param value: the unpacked sample.
+        :param stamp_ns: its header stamp, or its receive time on the node clock (ns).
+        """
+        self.value = value
+        self.stamp_ns = stamp_ns
+        self.invalid = False
+        self.received += 1
+
+    def reject(self) -> None:
+        """Drop the held sample: the latest message was invalid."""
+        self.value = None
+        self.invalid = True
+        self.received += 1
+
+    def state(self, now_ns: int, timeout_ns: int) -> InputState:
+        """
+        Judge the held sample.
+
+        :param now_ns: now on the node clock (ns).
+        :param timeout_ns: the largest acceptable age (ns).
+        :return: FRESH, or why the sample must not be used.
+        """
+        if self.value is None:
+            return InputState.INVALID if self.invalid else InputState.MISSING
+        if now_ns - self.stamp_ns > timeout_ns:
+            return InputState.STALE
+        return InputState.FRESH
+
+    def age_ms(self, now_ns: int) -> str:
+        """:return: the held sample's age in ms (or '-' when none is held), for diagnostics."""
+        if self.value is None:
+            return '-'
+        return f'{(now_ns - self.stamp_ns) / 1e6:.1f}'
+
+
+class RejectionCounter:
+    """Counts rejected input messages per topic and reason, logging them throttled."""
+
+    def __init__(self, node: Node) -> None:
+        """
+        Create an empty counter.
+
+        :param node: the node whose logger reports rejections.
+        """
+        self._node = node
+        self.counts: dict[str, int] = {}
+        self.total = 0
+
+    def count(self, error: InvalidMessageError) -> None:
+        """
+        Count one rejection.
+
+        :param error: what was wrong.
+        """
+        key = f'rejected{error.topic.replace("/", "_")}_{error.rejection.value}'
+        self.counts[key] = self.counts.get(key, 0) + 1
+        self.total += 1
+        self._node.get_logger().error(
+            f'rejected input, safe output instead: {error}', throttle_duration_sec=1.0
+        )
+
+
+def check_stamp(stamp_ns: int, now_ns: int, timeout_ns: int, topic: str) -> None:
+    """
+    Reject a stamp from the future (beyond the input timeout): a clock that cannot be trusted.
+
+    :param stamp_ns: the message's header stamp (ns).
+    :param now_ns: now on the node clock (ns).
+    :param timeout_ns: the input timeout (ns).
+    :param topic: its topic (for the error).
+    :raises InvalidMessageError: when the stamp is too far ahead.
+    """
+    if stamp_ns - now_ns > timeout_ns:
+        raise InvalidMessageError(
+            topic, Rejection.STAMP,
+            f'header.stamp {stamp_ns} ns is {(stamp_ns - now_ns) / 1e6:.1f} ms in the future'
+        )
+
+
+class CountedPublisher:
+    """A publisher that counts what it sent (the in-process graph drains the recorder by it)."""
+
+    def __init__(self, node: Node, message_type: type, topic: str, *,
+                 depth: int | None = None) -> None:
+        """
+        Create the publisher with the topic's QoS from the table.
+
+        :param node: the publishing node.
+        :param message_type: the message class.
+        :param topic: a contract topic.
+        :param depth: keep-last depth override (a publisher that sends bursts needs a history
+            that holds a whole burst until a reliable reader in another process acks it).
+        """
+        self._publisher = node.create_publisher(message_type, topic,
+                                                publisher_qos(topic, depth=depth))
+        self.topic = topic
+        self.count = 0
+
+    def publish(self, msg: Any) -> None:
+        """
+        Publish and count.
+
+        :param msg: the message (rclpy serializes it: reusing the object afterwards is safe).
+        """
+        self._publisher.publish(msg)
+        self.count += 1
+
+    def get_subscription_count(self) -> int:
+        """:return: matched subscriptions."""
+        return self._publisher.get_subscription_count()
 
 
 class DiagnosticsReporter:
@@ -124,11 +706,18 @@ class DiagnosticsReporter:
         """
         self._node = node
         self._period_ns = int(period_s * 1e9)
-        self._publisher = node.create_publisher(
-            DiagnosticArray, DIAGNOSTICS, topic_qos(DIAGNOSTICS)
-        )
+        self.publisher = CountedPublisher(node, DiagnosticArray, DIAGNOSTICS)
         self._next_ns: int | None = None
         self._hardware_id = hardware_id
+        self._name = f'esd_ros/{node.get_name()}'
+
+    def set_period(self, period_s: float) -> None:
+        """
+        Change the minimum time between reports (from the next report on).
+
+        :param period_s: the new period (s).
+        """
+        self._period_ns = int(period_s * 1e9)
 
     def due(self, now_ns: int) -> bool:
         """
@@ -159,13 +748,23 @@ class DiagnosticsReporter:
         set_stamp(array.header.stamp, now_ns)
         status = DiagnosticStatus(
             level=level,
-            name=f'esd_ros/{self._node.get_name()}',
+            name=self._name,
             message=message,
             hardware_id=self._hardware_id,
             values=[KeyValue(key=key, value=str(value)) for key, value in values.items()],
         )
         array.status = [status]
-        self._publisher.publish(array)
+        self.publisher.publish(array)
+
+
+def worst_level(*levels: bytes) -> bytes:
+    """
+    Combine diagnostic levels.
+
+    :param levels: DiagnosticStatus levels.
+    :return: the most severe.
+    """
+    return max(levels, key=lambda level: level[0])
 
 
 def run_node(
@@ -188,7 +787,7 @@ def run_node(
     try:
         try:
             node = factory()
-        except (ScenarioError, ValueError) as err:
+        except (ScenarioError, ValueError, ParameterException) as err:
             # Bad input: say what is wrong and exit before anything moves.
             print(f'error: {err}', file=sys.stderr)
             return EXIT_BAD_INPUT
@@ -200,6 +799,10 @@ def run_node(
                 break
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except RCLError:
+        # A callback raced the shutdown that rclpy's SIGINT handler started: a clean stop.
+        if rclpy.ok():
+            raise
     finally:
         if node is not None:
             close = getattr(node, 'close', None)

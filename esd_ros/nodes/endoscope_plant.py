@@ -3,7 +3,22 @@ endoscope_plant node: the simulated 3-DOF endoscope, M q'' + C q' + g = tau, at 
 
 lockstep: publishes /clock, /joint_states, /ee_twist and /ee_pose for tick k, then steps to k+1
 only when the /joint_command of tick k has arrived, so the graph runs as fast as it can and two
-runs give the same messages. realtime: a wall-clock timer steps with the latest command.
+runs give the same messages. With ``autostart`` it begins once every contract subscription is
+matched (and, with ``wait_for_recorder``, a recorder listens), so nothing of tick 0 is lost; in
+realtime too, unless ``wait_for_graph`` is false (then at once).
+
+realtime: a timer of the node clock at ``rate_hz`` on the clock's grid (phase 0 of the period).
+Each tick integrates every period that has elapsed on the clock since the previous one (normally
+one; after a stall of the process up to MAX_CATCHUP_S of them, each published: the physics
+never falls behind the clock and every state reaches the bag). State stamps are the physics
+times, on the clock's grid. A command acts from the first step after it arrived for at most
+``command_hold`` (2 ms), then the joints coast with zero effort: a damping effort held for many
+periods overshoots (the velocity loop converges at 130-400 1/s), coasting keeps the velocity
+the loop last reached. The watchdog: a command older than ``input_timeout`` (receive time on
+the node clock; /joint_command has no header) is stale (an ERROR on /diagnostics), and a
+rejected one gives zero effort at once. The joints' effort, velocity and position limits are
+enforced in every step (esd_ros/model/limits.py): the actuator saturates, the velocity is
+clipped, the hard stops stop.
 """
 
 from __future__ import annotations
@@ -13,25 +28,42 @@ from collections.abc import Sequence
 from diagnostic_msgs.msg import DiagnosticStatus
 from geometry_msgs.msg import PoseStamped, TwistStamped
 import numpy as np
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
-from rosgraph_msgs.msg import Clock
+from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from esd_ros.messages import all_finite, fill_pose, fill_twist, set_stamp
-from esd_ros.model.defaults import DEFAULT_RATE_HZ
+from esd_ros.messages import (
+    InvalidMessageError,
+    fill_pose,
+    fill_twist,
+    read_effort_command,
+    set_stamp,
+)
+from esd_ros.model.disturbance import Disturbance, disturbance_bound, parse_disturbance
+from esd_ros.model.limits import JointLimitedRobot, saturate_effort
 from esd_ros.model.planner import CutPlanner
 from esd_ros.model.plant import EndoscopePlant
 from esd_ros.model.robot import JOINT_NAMES
 from esd_ros.model.scenario import load_scenario
-from esd_ros.model.timebase import NANOSECONDS_PER_SECOND, period_ns, tick_count
+from esd_ros.model.timebase import NANOSECONDS_PER_SECOND, seconds, tick_count
 from esd_ros.nodes.common import (
-    DEFAULT_DIAGNOSTICS_PERIOD_S,
     DEFAULT_SCENARIO,
+    PLANT_PHASE,
+    CountedPublisher,
     DiagnosticsReporter,
+    FixedRateTimer,
+    InputState,
+    LatestInput,
+    ParameterGuard,
+    RejectionCounter,
     RunMode,
     declare,
+    declare_loop_settings,
+    in_range,
     run_node,
+    worst_level,
 )
 from esd_ros.topics import (
     BASE_FRAME,
@@ -41,11 +73,22 @@ from esd_ros.topics import (
     ENDOSCOPE_PLANT,
     JOINT_COMMAND,
     JOINT_STATES,
+    PUBLISHER_HISTORY_DEPTH,
+    TOPICS,
+    Cadence,
     topic_qos,
 )
 
-AUTOSTART_POLL_S = 0.05  # s, wall time between checks that the graph is connected
+AUTOSTART_POLL_S = 0.05  # s, steady time between checks that the graph is connected
+AUTOSTART_LOG_PERIOD_S = 2.0  # s between "waiting for" logs
+AUTOSTART_SETTLE_S = 0.5  # s the loop must stay connected before the autostart
+# Realtime: the most elapsed periods one tick integrates after a stall (beyond it the physics
+# skips time, counted as dropped periods): bounds the burst the rest of the graph must absorb.
+MAX_CATCHUP_S = 0.1
 ZERO_EFFORT = np.zeros(len(JOINT_NAMES))
+# Realtime: a command acts for at most this long after it arrived (two 1 kHz periods: the
+# controller's next command is due after one).
+DEFAULT_COMMAND_HOLD_S = 0.002
 
 
 class EndoscopePlantNode(Node):
@@ -53,71 +96,122 @@ class EndoscopePlantNode(Node):
 
     def __init__(self, **kwargs: object) -> None:
         super().__init__(ENDOSCOPE_PLANT, **kwargs)
+        guard = ParameterGuard(self)
         scenario_name = declare(
             self, 'scenario', DEFAULT_SCENARIO,
             'Scenario file path or bundled name; the tip starts at its `start`', read_only=True,
         )
-        self.mode = RunMode.parse(declare(
-            self, 'mode', RunMode.REALTIME.value,
-            'lockstep (simulated time, steps on each command) or realtime (wall-clock timer)',
-            read_only=True,
-        ))
-        rate_hz = declare(
-            self, 'rate_hz', DEFAULT_RATE_HZ, 'Plant integration and publication rate',
-            unit='Hz', low=1.0, high=100000.0, read_only=True,
+        self.settings = declare_loop_settings(
+            self, guard, phase=PLANT_PHASE,
+            rate_description='Plant integration and publication rate',
+            autostart_description='Start once every contract subscription is matched (realtime '
+            'with wait_for_graph false: at once); false: the in-process graph starts it',
         )
+        self.mode = self.settings.mode
         duration = declare(
             self, 'duration', 0.0,
-            'Lockstep run length; 0 = the scenario duration (default: path time + 2 s)',
-            unit='s', low=0.0, high=1e6, read_only=True,
+            'Run length; 0 = lockstep: the scenario duration (default: path time + 2 s), '
+            'realtime: until stopped', unit='s', low=0.0, high=1e6, read_only=True,
         )
-        self.autostart = declare(
-            self, 'autostart', True,
-            'Lockstep: start ticking once /ee_pose has subscribers and /joint_command a '
-            'publisher', read_only=True,
+        guard.validate('command_hold', in_range(1e-4, 1.0))
+        command_hold = declare(
+            self, 'command_hold', DEFAULT_COMMAND_HOLD_S,
+            'Realtime: longest a command acts after it arrived (set it above the controller '
+            'period); then zero effort until the next one', unit='s', low=1e-4, high=1.0,
+            read_only=True,
         )
-        diagnostics_period = declare(
-            self, 'diagnostics_period', DEFAULT_DIAGNOSTICS_PERIOD_S,
-            'Minimum time between /diagnostics reports', unit='s', low=0.01, high=3600.0,
+        self._hold_ns = round(command_hold * NANOSECONDS_PER_SECOND)
+        self._wait_for_recorder = declare(
+            self, 'wait_for_recorder', False,
+            'autostart: also wait until a recorder subscribes to every per-tick topic',
+            read_only=True,
         )
+        wait_for_graph = declare(
+            self, 'wait_for_graph', True,
+            'realtime autostart: start once the control loop is connected, so the bag and the '
+            'planner see the first state (false: at once; lockstep always waits)',
+            read_only=True,
+        )
+        disturbance_spec = declare(
+            self, 'disturbance', '',
+            'Disturbance SPEC (esd_ros/model/disturbance.py): external torque, sensor noise, '
+            'Bouc-Wen hysteresis, command delay; empty = the nominal plant', read_only=True,
+        )
+        self.disturbance = parse_disturbance(disturbance_spec)
         scenario = load_scenario(scenario_name)
-        self.period_ns = period_ns(rate_hz)
-        run_s = duration if duration > 0.0 else CutPlanner(scenario).duration
-        self.final_tick = tick_count(run_s, self.period_ns)
-        self.plant = EndoscopePlant.at_tip_position(scenario.start, self.period_ns)
+        self.period_ns = self.settings.period_ns
+        if duration > 0.0:
+            self.final_tick: int | None = tick_count(duration, self.period_ns)
+        elif self.mode is RunMode.LOCKSTEP:
+            self.final_tick = tick_count(CutPlanner(scenario).duration, self.period_ns)
+        else:
+            self.final_tick = None
+        self._robot = JointLimitedRobot()
+        self._limits = self._robot.limits
+        self.plant = EndoscopePlant.at_tip_position(
+            scenario.start, self.period_ns, self._robot,
+            disturbance=None if self.disturbance.is_zero else Disturbance(
+                self.disturbance, seconds(self.period_ns)),
+        )
 
-        self._clock_pub = self.create_publisher(Clock, CLOCK, topic_qos(CLOCK))
-        self._joint_pub = self.create_publisher(JointState, JOINT_STATES, topic_qos(JOINT_STATES))
-        self._twist_pub = self.create_publisher(TwistStamped, EE_TWIST, topic_qos(EE_TWIST))
-        self._pose_pub = self.create_publisher(PoseStamped, EE_POSE, topic_qos(EE_POSE))
-        self._diagnostics = DiagnosticsReporter(self, period_s=diagnostics_period)
+        self._max_catchup = max(1, round(MAX_CATCHUP_S * NANOSECONDS_PER_SECOND
+                                         / self.period_ns))
+        # A catch-up burst publishes up to MAX_CATCHUP_S of states at once: the writers keep
+        # them all until a recorder in another process has them (reliable, keep-last).
+        burst = max(PUBLISHER_HISTORY_DEPTH, self._max_catchup + 1)
+        self._clock_pub = CountedPublisher(self, ClockMsg, CLOCK)
+        self._joint_pub = CountedPublisher(self, JointState, JOINT_STATES, depth=burst)
+        self._twist_pub = CountedPublisher(self, TwistStamped, EE_TWIST, depth=burst)
+        self._pose_pub = CountedPublisher(self, PoseStamped, EE_POSE, depth=burst)
+        self._diagnostics = DiagnosticsReporter(self, period_s=self.settings.diagnostics_period_s)
+        guard.apply('diagnostics_period', self._diagnostics.set_period)
+        self.publishers_by_topic = {
+            pub.topic: pub for pub in (self._clock_pub, self._joint_pub, self._twist_pub,
+                                       self._pose_pub, self._diagnostics.publisher)
+        }
         self.create_subscription(
             Float64MultiArray, JOINT_COMMAND, self.on_joint_command, topic_qos(JOINT_COMMAND)
         )
 
-        self._clock_msg = Clock()
+        self._clock_msg = ClockMsg()
         self._joint_msg = JointState()
         self._joint_msg.name = list(JOINT_NAMES)
         self._twist_msg = TwistStamped()
         self._twist_msg.header.frame_id = BASE_FRAME
         self._pose_msg = PoseStamped()
         self._pose_msg.header.frame_id = BASE_FRAME
-        self._command = ZERO_EFFORT.copy()
-        self._rejected_commands = 0
+        self._command = LatestInput(JOINT_COMMAND)
+        self._received: tuple[tuple[int, np.ndarray | None], ...] = ((0, None), (0, None))
+        self._rejections = RejectionCounter(self)
+        self._zero_effort_steps = 0
+        self._saturated_commands = 0
         self.started = False
         self.finished = False
+        # realtime: physics time = self._start_ns + tick * period on the node clock
+        self._start_ns = 0
+        self._initial_published = False
+        self._dropped_periods = 0
         self._startup_timer = None
-        if self.mode is RunMode.LOCKSTEP:
-            if self.autostart:
-                self._startup_timer = self.create_timer(AUTOSTART_POLL_S, self.on_startup_poll)
-        else:
-            self._step_timer = self.create_timer(
-                self.period_ns / NANOSECONDS_PER_SECOND, self.on_step_timer
+        self._connected_polls = 0
+        self._step_timer: FixedRateTimer | None = None
+        guard.activate()
+        if self.mode is RunMode.REALTIME:
+            self._step_timer = FixedRateTimer(
+                self, self.period_ns, self.settings.phase, self.on_step_timer
             )
-            self.started = True
+        if self.settings.autostart:
+            if self.mode is RunMode.REALTIME and not wait_for_graph:
+                self.start()
+            else:
+                # Steady time: with use_sim_time the node clock is the /clock this node
+                # publishes, which stands still until it starts.
+                self._startup_timer = self.create_timer(
+                    AUTOSTART_POLL_S, self.on_startup_poll,
+                    clock=Clock(clock_type=ClockType.STEADY_TIME),
+                )
         self.get_logger().info(
-            f'{self.mode.value} at {rate_hz:g} Hz from tip {list(scenario.start)}'
-            + (f', {self.final_tick} ticks' if self.mode is RunMode.LOCKSTEP else '')
+            f'{self.mode.value} at {self.settings.rate_hz:g} Hz from tip {list(scenario.start)}'
+            + (f', {self.final_tick} ticks' if self.final_tick is not None else '')
         )
 
     @property
@@ -125,61 +219,172 @@ class EndoscopePlantNode(Node):
         """:return: index of the state last published (0 is the initial state)."""
         return self.plant.tick
 
+    @property
+    def dropped_periods(self) -> int:
+        """:return: realtime periods skipped after stalls longer than MAX_CATCHUP_S."""
+        return self._dropped_periods
+
+    @property
+    def timer(self) -> FixedRateTimer | None:
+        """:return: the realtime timer (None in lockstep)."""
+        return self._step_timer
+
+    def missing_connections(self) -> list[str]:
+        """
+        List what the autostart still waits for.
+
+        :return: one entry per contract topic without its publisher or all its contract
+            subscribers (plus a recorder on every per-tick topic with ``wait_for_recorder``);
+            for this node's own publishers the subscriptions must be matched, not only known.
+        """
+        recorder = 1 if self._wait_for_recorder else 0
+        own = self.publishers_by_topic
+        missing = []
+        for name, spec in TOPICS.items():
+            per_tick = spec.cadence is Cadence.PER_TICK
+            if name == CLOCK and self.mode is not RunMode.LOCKSTEP:
+                continue
+            needed = len(spec.subscribers) + (recorder if per_tick else 0)
+            if needed == 0:
+                continue
+            publishers = self.count_publishers(name)
+            subscribers = (own[name].get_subscription_count() if name in own
+                           else self.count_subscribers(name))
+            if publishers < 1 or subscribers < needed:
+                missing.append(f'{name} ({publishers}/1 publishers, {subscribers}/{needed} '
+                               'subscribers)')
+        return missing
+
     def graph_connected(self) -> bool:
-        """:return: whether the loop is closed: someone reads the state and sends commands."""
-        return (
-            self._pose_pub.get_subscription_count() > 0
-            and self._joint_pub.get_subscription_count() > 0
-            and self.count_publishers(JOINT_COMMAND) > 0
-        )
+        """:return: whether the control loop is closed (autostart)."""
+        return not self.missing_connections()
 
     def on_startup_poll(self) -> None:
-        """Lockstep autostart: begin once the control loop is connected."""
-        if self.graph_connected():
+        """Autostart: begin once the control loop has been connected for the settle time."""
+        missing = self.missing_connections()
+        if missing:
+            self._connected_polls = 0
+            self.get_logger().info(f'{self.mode.value}: waiting for {", ".join(missing)}',
+                                   throttle_duration_sec=AUTOSTART_LOG_PERIOD_S)
+            return
+        # Another node's writer matches its readers shortly after they are discovered: give
+        # the matching time, so that nothing of the first ticks is lost.
+        self._connected_polls += 1
+        if self._connected_polls * AUTOSTART_POLL_S >= AUTOSTART_SETTLE_S:
             self.destroy_timer(self._startup_timer)
             self._startup_timer = None
             self.start()
 
     def start(self) -> None:
-        """Lockstep: publish the initial state (tick 0), which drives the whole graph."""
+        """Start: lockstep publishes tick 0 (which drives the graph), realtime starts the timer."""
         if self.started:
             return
         self.started = True
-        self._publish_state()
+        if self.mode is RunMode.LOCKSTEP:
+            self._publish_state(self.plant.time_ns)
+        else:
+            self._step_timer.start()
+
+    def stop(self) -> None:
+        """Realtime: stop stepping (the state stays where it is); lockstep: nothing to stop."""
+        if self._step_timer is not None:
+            self._step_timer.stop()
 
     def on_joint_command(self, msg: Float64MultiArray) -> None:
         """Take the effort command; in lockstep it is this tick's, so step and publish."""
-        effort = np.asarray(msg.data, dtype=float)
-        if effort.shape != (len(JOINT_NAMES),) or not all_finite(effort):
+        lockstep = self.mode is RunMode.LOCKSTEP
+        try:
+            effort = read_effort_command(msg, self._limits.effort, JOINT_COMMAND)
+        except InvalidMessageError as err:
             # A corrupt command is never applied: the joints get zero effort instead.
-            self._rejected_commands += 1
-            self.get_logger().error(
-                f'/joint_command must be {len(JOINT_NAMES)} finite efforts '
-                f'({", ".join(JOINT_NAMES)}), got {list(msg.data)}',
-                throttle_duration_sec=1.0,
-            )
-            effort = ZERO_EFFORT
-        self._command = effort
-        if self.mode is not RunMode.LOCKSTEP or not self.started or self.finished:
+            self._rejections.count(err)
+            self._command.reject()
+        else:
+            self._command.set(effort, 0 if lockstep else self.get_clock().now().nanoseconds)
+        if not lockstep:
+            # The latest two commands (None: a rejected one) with their receive times.
+            value = self._command.value
+            received = (self.get_clock().now().nanoseconds if value is None
+                        else self._command.stamp_ns)
+            held = None if value is None else self._saturated(value)
+            self._received = ((received, held), self._received[0])
+            return
+        if not self.started or self.finished:
             return
         if self.plant.tick >= self.final_tick:
             self.finished = True  # the final tick's command has been received: nothing is lost
             return
-        self.plant.step(self._command)
-        self._publish_state()
+        command = self._command.value
+        if command is None:
+            self._zero_effort_steps += 1
+            command = ZERO_EFFORT
+        self.plant.step(self._saturated(command))
+        self._publish_state(self.plant.time_ns)
 
-    def on_step_timer(self) -> None:
-        """Realtime: step with the latest command (zero-order hold) and publish."""
-        self.plant.step(self._command)
-        self._publish_state()
+    def _effort_at(self, step_ns: int) -> np.ndarray | None:
+        """
+        Pick the effort of the step that starts at a time (zero-order hold with a limit).
 
-    def _publish_state(self) -> None:
-        stamp_ns = self.plant.time_ns
+        A command acts from the first step that starts after it arrived, for at most
+        ``command_hold``: holding a damping effort for many periods would overshoot (the
+        velocity loop converges at 130-400 1/s), coasting with zero effort keeps the velocity
+        the loop last reached.
+
+        :param step_ns: the step's start on the node clock (ns).
+        :return: the saturated effort, or None for zero.
+        """
+        for received_ns, effort in self._received:
+            if received_ns <= step_ns:
+                if effort is None or step_ns - received_ns > self._hold_ns:
+                    return None
+                return effort
+        return None
+
+    def _saturated(self, command: np.ndarray) -> np.ndarray:
+        effort, saturated = saturate_effort(command, self._limits)
+        if saturated:
+            self._saturated_commands += 1
+        return effort
+
+    def on_step_timer(self, now_ns: int) -> None:
+        """
+        Realtime: integrate the periods elapsed on the clock with the held command, publish each.
+
+        :param now_ns: the tick's time on the node clock (ns).
+        """
+        if not self._initial_published:
+            # The first tick publishes the initial state; physics time starts here, on the grid.
+            self._initial_published = True
+            self._start_ns = now_ns - (now_ns - self._step_timer.offset_ns) % self.period_ns
+            self._publish_state(self._start_ns)
+            return
+        due = (now_ns - self._start_ns) // self.period_ns - self.plant.tick
+        if due <= 0:
+            return
+        if due > self._max_catchup:
+            self._dropped_periods += due - self._max_catchup
+            self._start_ns += (due - self._max_catchup) * self.period_ns
+            due = self._max_catchup
+        fresh = self._command.state(now_ns, self.settings.input_timeout_ns) is InputState.FRESH
+        for _ in range(due):
+            step_ns = self._start_ns + self.plant.tick * self.period_ns
+            effort = self._effort_at(step_ns) if fresh else None
+            if effort is None:
+                effort = ZERO_EFFORT  # no command held: the joints coast
+                self._zero_effort_steps += 1
+            self.plant.step(effort)
+            self._publish_state(step_ns + self.period_ns)
+            if self.final_tick is not None and self.plant.tick >= self.final_tick:
+                self.finished = True
+                self.stop()
+                break
+        if self._diagnostics.due(now_ns):
+            self._report(now_ns)
+
+    def _publish_state(self, stamp_ns: int) -> None:
         if self.mode is RunMode.LOCKSTEP:
             set_stamp(self._clock_msg.clock, stamp_ns)
             self._clock_pub.publish(self._clock_msg)
-        else:
-            stamp_ns = self.get_clock().now().nanoseconds
         state = self.plant.state
         set_stamp(self._joint_msg.header.stamp, stamp_ns)
         self._joint_msg.position = state.joint_positions
@@ -190,13 +395,44 @@ class EndoscopePlantNode(Node):
         self._twist_pub.publish(self._twist_msg)
         fill_pose(self._pose_msg, stamp_ns, state.tip_position, state.tip_quaternion)
         self._pose_pub.publish(self._pose_msg)
-        if self._diagnostics.due(stamp_ns):
-            level = DiagnosticStatus.OK if self._rejected_commands == 0 else DiagnosticStatus.WARN
-            self._diagnostics.publish(
-                stamp_ns, level, f'tick {self.plant.tick}',
-                {'tick': self.plant.tick, 'final_tick': self.final_tick,
-                 'rejected_commands': self._rejected_commands},
-            )
+        if self.mode is RunMode.LOCKSTEP and self._diagnostics.due(stamp_ns):
+            self._report(stamp_ns)
+
+    def _report(self, now_ns: int) -> None:
+        warn = (self._rejections.total or self._robot.limit_events or self._dropped_periods
+                or self._saturated_commands)
+        level = DiagnosticStatus.WARN if warn else DiagnosticStatus.OK
+        values: dict[str, object] = {
+            'mode': self.mode.value,
+            'rate_hz': self.settings.rate_hz,
+            'tick': self.plant.tick,
+            'final_tick': self.final_tick if self.final_tick is not None else '-',
+            'commands_received': self._command.received,
+            'rejected_commands': self._rejections.total,
+            'zero_effort_steps': self._zero_effort_steps,
+            'saturated_commands': self._saturated_commands,
+            'limit_events': self._robot.limit_events,
+            # Recorded with the bag, so offline verification knows the disturbance bound.
+            'disturbance': self.disturbance.to_spec(),
+            'disturbance_torque_bound': disturbance_bound(self.disturbance),
+        }
+        message = f'tick {self.plant.tick}'
+        if self.mode is RunMode.REALTIME:
+            command = self._command.state(now_ns, self.settings.input_timeout_ns)
+            if command is not InputState.FRESH and self.plant.tick > 0:
+                level = worst_level(level, DiagnosticStatus.ERROR)
+                message = f'{command.value} /joint_command: zero effort'
+            values.update(self._step_timer.monitor.report(now_ns))
+            values.update({
+                'physics_rate_hz': self.settings.rate_hz,
+                'dropped_periods': self._dropped_periods,
+                'command': command.value,
+                'command_age_ms': self._command.age_ms(now_ns),
+                'command_hold_s': self._hold_ns / NANOSECONDS_PER_SECOND,
+                'input_timeout_s': self.settings.input_timeout_ns / NANOSECONDS_PER_SECOND,
+            })
+        values.update(self._rejections.counts)
+        self._diagnostics.publish(now_ns, level, message, values)
 
 
 def main(args: Sequence[str] | None = None) -> int:

@@ -1,0 +1,176 @@
+"""
+`esd robustness`: Monte Carlo safety under disturbance, with and without the robust (ISSf) term.
+
+    esd robustness SCENARIO --seeds N --disturbance SPEC [--jobs J] [--json]
+    esd robustness random --seeds 1000 [--jobs J]          # random scenarios, no disturbance
+
+The stated bound: under a torque bounded by D_i per joint the model-free loop u = -kd J^+ e
+tracks with a joint-velocity error <= D_i / kd_i (steady state), i.e. a tip-velocity error
+``e_max = max_x sum_i ||J_i(q)|| D_i / kd_i`` over the reference path, so the CBF condition
+degrades to ``h' >= -alpha h - e_max`` and ``h >= -gamma(||d||) = -e_max / alpha``. The robust
+variant adds that margin to every constraint (``disturbance_margin = e_max``), which restores
+``h >= 0`` in the same argument.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import replace
+import json
+import os
+
+import numpy as np
+
+from esd_ros.commands.common import (
+    DEFAULT_SCENARIO,
+    EXIT_BAD_INPUT,
+    EXIT_SAFE,
+    EXIT_UNSAFE,
+    error,
+    positive_float,
+)
+
+DEFAULT_SEEDS = 20
+NOMINAL = 'nominal filter'
+ROBUST = 'robust (ISSf margin)'
+
+
+def tip_velocity_error_bound(scenario: object, spec: object, kd: np.ndarray) -> float:
+    """
+    Bound the tip-velocity tracking error a bounded joint torque causes (the stated gamma).
+
+    :param scenario: the scenario (its reference path spans the workspace used).
+    :param spec: the DisturbanceSpec.
+    :param kd: the controller's per-joint gains.
+    :return: e_max (m/s) = max over the path's waypoints of sum_i ||J e_i|| D_i / kd_i.
+    """
+    from esd_ros.model.planner import reference_waypoints
+    from esd_ros.model.robot import EndoscopeRobot
+
+    robot = EndoscopeRobot()
+    joint_error = np.asarray(spec.torque_bound) / kd  # per-joint velocity error bound
+    return max(
+        float(np.linalg.norm(robot.jacobian(robot.inverse_kinematics(point)), axis=0)
+              @ joint_error)
+        for point in reference_waypoints(scenario)
+    )
+
+
+def command_robustness(args: argparse.Namespace) -> int:
+    """Run the Monte Carlo study and print its table."""
+    from esd_ros.model.controller import DEFAULT_KD
+    from esd_ros.model.disturbance import DisturbanceSpecError, parse_disturbance
+    from esd_ros.model.scenario import ScenarioError, load_scenario
+    from esd_ros.model.sim import SimConfig, effective_alpha
+    from esd_ros.montecarlo import (
+        RANDOM_SCENARIOS,
+        disturbed_run,
+        random_run,
+        run_parallel,
+        summarize_random,
+        summarize_variants,
+    )
+
+    try:
+        spec = parse_disturbance(args.disturbance)
+    except DisturbanceSpecError as err:
+        error(f'--disturbance: {err}')
+        return EXIT_BAD_INPUT
+    config = SimConfig(duration=args.duration, disturbance=spec)
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    if args.scenario == RANDOM_SCENARIOS:
+        outcomes = run_parallel([(random_run, (seed, config)) for seed in seeds],
+                                jobs=args.jobs, progress=not args.json)
+        rows = summarize_random(outcomes)
+        result = {'study': 'random scenarios', 'disturbance': spec.to_spec(), 'rows': rows}
+    else:
+        try:
+            scenario = load_scenario(args.scenario)
+        except ScenarioError as err:
+            error(str(err))
+            return EXIT_BAD_INPUT
+        e_max = tip_velocity_error_bound(scenario, spec, np.asarray(DEFAULT_KD))
+        alpha = effective_alpha(scenario, None)
+        robust = replace(config, disturbance_margin=args.margin if args.margin is not None
+                         else e_max, issf_epsilon=args.issf_epsilon)
+        tasks = [(disturbed_run, (scenario, config, seed, NOMINAL)) for seed in seeds]
+        tasks += [(disturbed_run, (scenario, robust, seed, ROBUST)) for seed in seeds]
+        outcomes = run_parallel(tasks, jobs=args.jobs, progress=not args.json)
+        rows = summarize_variants(outcomes)
+        result = {
+            'study': 'disturbance', 'scenario': scenario.name, 'disturbance': spec.to_spec(),
+            'torque_bound_inf': max(spec.torque_bound), 'alpha': alpha,
+            'tip_velocity_error_bound_m_s': e_max, 'gamma_m': e_max / alpha,
+            'robust_margin_m_s': robust.disturbance_margin, 'rows': rows,
+        }
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(format_result(result))
+    unsafe = any(row['unsafe_runs'] for row in rows
+                 if row.get('variant', ROBUST) == ROBUST or args.scenario == RANDOM_SCENARIOS)
+    return EXIT_UNSAFE if unsafe else EXIT_SAFE
+
+
+def format_result(result: dict) -> str:
+    """
+    Format a study's result as a table.
+
+    :param result: from :func:`command_robustness`.
+    :return: the text.
+    """
+    lines = [f'{result["study"]}: disturbance {result["disturbance"]}']
+    if result['study'] == 'disturbance':
+        lines.append(
+            f'scenario {result["scenario"]}, alpha {result["alpha"]} 1/s, ||d||_inf '
+            f'{result["torque_bound_inf"]:g}, e_max {result["tip_velocity_error_bound_m_s"]:.3g} '
+            f'm/s, stated bound h >= -gamma = {-result["gamma_m"] * 1e3:.4f} mm'
+        )
+        lines.append(f'{"variant":<24}{"runs":>6}{"unsafe":>8}{"worst min h (mm)":>18}'
+                     f'{"median min h (mm)":>19}')
+        for row in result['rows']:
+            worst, median = row['worst_min_h_m'] * 1e3, row['median_min_h_m'] * 1e3
+            lines.append(f'{row["variant"]:<24}{row["runs"]:>6}{row["unsafe_runs"]:>8}'
+                         f'{worst:>18.4f}{median:>19.4f}')
+    else:
+        lines.append(f'{"group":<28}{"runs":>6}{"unsafe":>8}{"worst min h (mm)":>18}'
+                     f'{"median swept (deg)":>20}')
+        for row in result['rows']:
+            lines.append(f'{row["group"]:<28}{row["runs"]:>6}{row["unsafe_runs"]:>8}'
+                         f'{row["worst_min_h_m"] * 1e3:>18.4f}{row["median_swept_deg"]:>20.1f}')
+    return '\n'.join(lines)
+
+
+def register(commands: argparse._SubParsersAction) -> None:
+    """
+    Add `esd robustness`.
+
+    :param commands: the `esd` sub-parsers.
+    """
+    parser = commands.add_parser(
+        'robustness', help='Monte Carlo safety under disturbance (pure-numpy loop, parallel)',
+        description='Seeded Monte Carlo on the pure-numpy closed loop. With a scenario: each '
+        'seed with the nominal filter and with the robust (ISSf) margin, against the stated '
+        'bound h >= -gamma(||d||). With `random`: one random scenario per seed. Exit 0 when the '
+        'robust variant (or every random scenario) stayed safe, 1 otherwise.',
+    )
+    parser.add_argument('scenario', nargs='?', default=DEFAULT_SCENARIO,
+                        help=f'scenario file or bundled name, or `random` (default '
+                        f'{DEFAULT_SCENARIO})')
+    parser.add_argument('--seeds', type=int, default=DEFAULT_SEEDS,
+                        help=f'number of seeded runs (default {DEFAULT_SEEDS})')
+    parser.add_argument('--first-seed', type=int, default=0, help='first seed (default 0)')
+    parser.add_argument('--disturbance', default='none',
+                        help='disturbance SPEC (see esd_ros/model/disturbance.py), e.g. '
+                        "'torque=random:2e-5,2e-8,5e-9@5'")
+    parser.add_argument('--duration', type=positive_float, default=None,
+                        help="run length in s (default: the scenario's)")
+    parser.add_argument('--margin', type=float, default=None,
+                        help='robust variant: disturbance margin in m/s (default: the stated '
+                        'e_max)')
+    parser.add_argument('--issf-epsilon', type=positive_float, default=None,
+                        help='robust variant: also the ISSf term ||grad h||^2 / epsilon')
+    parser.add_argument('--jobs', type=int, default=os.cpu_count() or 1,
+                        help='worker processes (default: the number of cores)')
+    parser.add_argument('--json', action='store_true', help='print one JSON object')
+    parser.set_defaults(handler=command_robustness)
