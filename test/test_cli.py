@@ -156,3 +156,34 @@ def test_sim_rejects_a_bad_disturbance(tmp_path: Path, capsys: pytest.CaptureFix
                      '--bag', str(tmp_path / 'bag')]) == 2
     assert 'wobble' in capsys.readouterr().err
     assert not (tmp_path / 'bag').exists()
+
+
+def test_sigkill_leaves_a_bag_that_verifies_as_truncated(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Judge a bag whose writer was killed with SIGKILL: readable to the cut, said truncated."""
+    bag = tmp_path / 'killed'
+    process = subprocess.Popen(
+        [sys.executable, '-m', 'esd_ros.cli', 'sim', 'scenario3', '--bag', str(bag)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=dict(os.environ),
+    )
+    try:
+        deadline = time.monotonic() + DEADLINE_S
+        mcap = bag / 'killed.mcap'
+        while not (mcap.exists() and mcap.stat().st_size > FIRST_CHUNK_BYTES):
+            assert process.poll() is None, 'the run ended before it could be killed'
+            assert time.monotonic() < deadline, 'the run did not start writing'
+            time.sleep(0.05)
+        process.kill()
+        process.wait(timeout=DEADLINE_S)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    assert not (bag / 'metadata.yaml').exists()
+    report = verify_bag(bag)
+    assert report.truncated
+    assert report.samples > 500
+    assert report.safe
+    capsys.readouterr()
+    assert esd_main(['verify', str(bag)]) == 0
+    assert 'TRUNCATED' in capsys.readouterr().out

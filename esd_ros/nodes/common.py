@@ -799,8 +799,9 @@ def run_node(
                 break
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except RCLError:
-        # A callback raced the shutdown that rclpy's SIGINT handler started: a clean stop.
+    except (RCLError, RuntimeError):
+        # A callback (or the EventsExecutor's own dispatch, which then raises a bare pybind11
+        # RuntimeError) raced the shutdown that rclpy's SIGINT handler started: a clean stop.
         if rclpy.ok():
             raise
     finally:
