@@ -75,10 +75,30 @@ class VelocityController:
         """
         jacobian = self._robot.jacobian(q)
         velocity_error = jacobian @ np.asarray(qd, dtype=float) - safe_velocity
-        # J is square: where it is well conditioned J^+ e = J^-1 e, and solving is ~6x cheaper
-        # than the SVD behind pinv on this 1 kHz path; near a singularity keep the pseudo-inverse.
-        if abs(np.linalg.det(jacobian)) > SINGULAR_DETERMINANT:
-            joint_error = np.linalg.solve(jacobian, velocity_error)
-        else:
-            joint_error = np.linalg.pinv(jacobian) @ velocity_error
+        joint_error = _pseudo_inverse_times(jacobian, velocity_error)
         return -self._kd * joint_error
+
+
+def _pseudo_inverse_times(jacobian: np.ndarray, vector: np.ndarray) -> np.ndarray:
+    """
+    Compute ``J^+ v`` for the square 3x3 Jacobian.
+
+    Where J is well conditioned J^+ = J^-1, applied here by Cramer's rule in plain floats (the
+    SVD behind np.linalg.pinv costs ~30 us on this 1 kHz path); near a singularity the
+    pseudo-inverse itself.
+
+    :param jacobian: J(q), (3, 3).
+    :param vector: v, (3,).
+    :return: J^+ v.
+    """
+    (a, b, c), (d, e, f), (g, h, i) = jacobian.tolist()
+    minor_a, minor_b, minor_c = e * i - f * h, d * i - f * g, d * h - e * g
+    determinant = a * minor_a - b * minor_b + c * minor_c
+    if abs(determinant) <= SINGULAR_DETERMINANT:
+        return np.linalg.pinv(jacobian) @ vector
+    x, y, z = vector.tolist()
+    return np.array((
+        (minor_a * x - (b * i - c * h) * y + (b * f - c * e) * z) / determinant,
+        (-minor_b * x + (a * i - c * g) * y - (a * f - c * d) * z) / determinant,
+        (minor_c * x - (a * h - b * g) * y + (a * e - b * d) * z) / determinant,
+    ))

@@ -93,6 +93,10 @@ class SafeSet:
         )
         self._radii = np.array([spec.radius for spec in specs], dtype=np.float64)
         self._signs = np.array([_KIND_SIGN[spec.kind] for spec in specs], dtype=np.float64)
+        self._rows = tuple(
+            (*map(float, center), float(radius), float(sign))
+            for center, radius, sign in zip(self._centers, self._radii, self._signs, strict=True)
+        )
         self._is_depth = np.array(
             [spec.kind is ConstraintKind.DEPTH for spec in specs], dtype=bool
         )
@@ -176,20 +180,20 @@ class SafeSet:
         point = np.asarray(position, dtype=np.float64)
         if point.shape != (SPACE_DIM,):
             raise ValueError(f'position must have shape (3,), got {point.shape}')
-        dx = point[0] - self._centers[:, 0]
-        dy = point[1] - self._centers[:, 1]
-        dz = point[2] - self._centers[:, 2]
-        distance = np.sqrt(dx * dx + dy * dy + dz * dz)
-        values = self._signs * (distance - self._radii)
-        offsets = np.stack((dx, dy, dz), axis=1)
-        # Zero where the distance is zero: any unit vector would be an arbitrary choice there.
-        units = np.divide(
-            offsets,
-            distance[:, np.newaxis],
-            out=np.zeros_like(offsets),
-            where=distance[:, np.newaxis] != 0.0,  # NaN divides, giving NaN
-        )
-        gradients = units * self._signs[:, np.newaxis]
+        # Plain floats: a handful of rows at 1 kHz, where numpy's per-call overhead dominates.
+        # The same operations in the same order as values(), so both are bitwise equal.
+        x, y, z = float(point[0]), float(point[1]), float(point[2])
+        size = len(self._rows)
+        values = np.empty(size)
+        gradients = np.zeros((size, SPACE_DIM))
+        for row, (cx, cy, cz, radius, sign) in enumerate(self._rows):
+            dx, dy, dz = x - cx, y - cy, z - cz
+            distance = math.sqrt(dx * dx + dy * dy + dz * dz)
+            values[row] = sign * (distance - radius)
+            # Zero where the distance is zero: any unit vector would be an arbitrary choice.
+            if distance != 0.0:  # NaN divides, giving NaN
+                gradients[row] = (dx / distance * sign, dy / distance * sign,
+                                  dz / distance * sign)
         return values, gradients
 
     def values(self, position: Any) -> np.ndarray:
