@@ -45,6 +45,7 @@ from esd_ros.bag_reader import (
 )
 from esd_ros.exit_codes import EXIT_SAFE, EXIT_UNSAFE
 from esd_ros.model.defaults import DEFAULT_ALPHA, DEFAULT_CHECK_TOLERANCE
+from esd_ros.model.disturbance import NOMINAL_SPEC
 from esd_ros.model.planner import CutPlanner, circle_basis, marking_plane_normal
 from esd_ros.model.safe_set import ConstraintKind, SafeSet, activation_mask_over_time
 from esd_ros.model.scenario import Scenario, ScenarioError, parse_scenario
@@ -1008,7 +1009,7 @@ def format_report(report: VerificationReport) -> str:
     if report.truncated:
         lines.append(f'TRUNCATED: {report.completeness.truncation}; judged on the '
                      f'{report.completeness.messages} messages read')
-    if report.disturbance is not None:
+    if report.disturbance not in (None, NOMINAL_SPEC):
         lines.append(f'disturbance (recorded by the plant): {report.disturbance} '
                      f'(||d||_inf {report.disturbance_torque_bound:g})')
     for warning in report.warnings:

@@ -45,6 +45,9 @@ BOUC_WEN_EXPONENT = 1.0
 _BOUC_WEN_MIN_SCALE = 1e-12
 
 
+NOMINAL_SPEC = 'none'
+
+
 class TorqueKind(enum.Enum):
     NONE = 'none'
     CONSTANT = 'const'
@@ -79,7 +82,9 @@ class DisturbanceSpec:
         )
 
     def to_spec(self) -> str:
-        """:return: the SPEC string that parses back to this (canonical form)."""
+        """:return: the SPEC string that parses back to this (canonical form; 'none')."""
+        if self.is_zero:
+            return NOMINAL_SPEC
         parts = []
         if self.torque_kind is not TorqueKind.NONE:
             bounds = ','.join(repr(value) for value in self.torque_bound)
@@ -116,7 +121,7 @@ def parse_disturbance(spec: str) -> DisturbanceSpec:
     """
     fields: dict[str, object] = {}
     text = spec.strip()
-    if text in ('', 'none'):
+    if text in ('', NOMINAL_SPEC):
         return DisturbanceSpec()
     for part in (piece.strip() for piece in text.split(';')):
         if not part:
