@@ -4,7 +4,8 @@ The one table of topics, message types and QoS (design.md section 3).
 Nodes, the recorder, the in-process graph and the offline tools all read it, so a topic's name,
 type, QoS and how its freshness is judged are written down exactly once.
 
-QoS: reliable keep-last (depth 10) for the control topics; reliable transient-local depth 1 for
+QoS: reliable keep-last for the control topics (readers depth 10, writers a 1000-message
+history so a slow reader in another process loses nothing); reliable transient-local depth 1 for
 /scenario, /reference_path and /markers, so a late joiner (RViz, Foxglove, a recorder started
 late) gets the last value; /clock as rclpy's time source reads it.
 
