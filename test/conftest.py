@@ -45,6 +45,20 @@ class GraphRuns:
         return self._runs[key]
 
 
+@pytest.fixture
+def context():
+    """Give each test its own rclpy context, shut down afterwards."""
+    import rclpy
+    from rclpy.context import Context
+
+    ctx = Context()
+    rclpy.init(context=ctx)
+    try:
+        yield ctx
+    finally:
+        rclpy.shutdown(context=ctx)
+
+
 @pytest.fixture(scope='session')
 def graph_runs(tmp_path_factory: pytest.TempPathFactory) -> GraphRuns:
     """Session cache of lockstep graph runs (each takes seconds; several tests read each)."""

@@ -7,8 +7,6 @@ import math
 from geometry_msgs.msg import PoseStamped, TwistStamped
 import numpy as np
 import pytest
-import rclpy
-from rclpy.context import Context
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
@@ -33,17 +31,6 @@ LOCKSTEP = Parameter('mode', value=RunMode.LOCKSTEP.value)
 SAFE_POSITION = (0.0075, 0.0, 0.032)   # scenario1: 4.5 mm outside the tumor's margin
 SCENARIO1 = Parameter('scenario', value='scenario1')
 LIMITS = JointLimits()
-
-
-@pytest.fixture
-def context():
-    """Give each test its own rclpy context, shut down afterwards."""
-    ctx = Context()
-    rclpy.init(context=ctx)
-    try:
-        yield ctx
-    finally:
-        rclpy.shutdown(context=ctx)
 
 
 def _capture(publisher) -> list:

@@ -44,17 +44,6 @@ NODES = {
 }
 
 
-@pytest.fixture
-def context():
-    """Give each test its own rclpy context, shut down afterwards."""
-    ctx = Context()
-    rclpy.init(context=ctx)
-    try:
-        yield ctx
-    finally:
-        rclpy.shutdown(context=ctx)
-
-
 def _set(node: Node, name: str, value: object):  # noqa: ANN202 - SetParametersResult
     return node.set_parameters([Parameter(name, value=value)])[0]
 

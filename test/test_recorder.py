@@ -10,8 +10,6 @@ import time
 from geometry_msgs.msg import PoseStamped
 from mcap.reader import make_reader
 import pytest
-import rclpy
-from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -29,17 +27,6 @@ from esd_ros.topics import EE_POSE, SCENARIO, topic_qos
 
 MESSAGES = 200
 DEADLINE_S = 10.0
-
-
-@pytest.fixture
-def context():
-    """Give each test its own rclpy context, shut down afterwards."""
-    ctx = Context()
-    rclpy.init(context=ctx)
-    try:
-        yield ctx
-    finally:
-        rclpy.shutdown(context=ctx)
 
 
 def _spin_until(executor, predicate, deadline_s: float = DEADLINE_S) -> None:

@@ -6,42 +6,26 @@ import argparse
 from pathlib import Path
 
 from esd_ros.commands.common import (
-    DEFAULT_SCENARIO,
     EXIT_BAD_INPUT,
     EXIT_INTERRUPTED,
     EXIT_RUN_FAILED,
+    BadRunInput,
+    add_run_arguments,
+    check_run_input,
     error,
-    positive_float,
 )
 
 
 def command_launch(args: argparse.Namespace) -> int:
     """Run one process per node, record the bag, stop everything in order, print the verdict."""
-    from esd_ros.bag_writer import BagPathError, check_bag_path
-    from esd_ros.commands.sim import default_bag_path
-    from esd_ros.model.robot import EndoscopeRobot, UnreachableError
-    from esd_ros.model.scenario import ScenarioError, load_scenario, resolve_scenario_path
     from esd_ros.nodes.common import RunMode
 
     # Everything the nodes would reject is checked before a process starts.
     try:
-        scenario = load_scenario(args.scenario)
-        effective = scenario.with_overrides(alpha=args.alpha, duration=args.duration)
-    except ScenarioError as err:
-        error(str(err))
+        checked = check_run_input(args)
+    except BadRunInput:
         return EXIT_BAD_INPUT
-    try:
-        EndoscopeRobot().inverse_kinematics(effective.start)
-    except UnreachableError as err:
-        error(f'{scenario.source}: start: not reachable by the endoscope: {err}')
-        return EXIT_BAD_INPUT
-    bag = Path(args.bag) if args.bag else default_bag_path(effective.name)
-    try:
-        check_bag_path(bag)
-    except BagPathError as err:
-        error(str(err))
-        return EXIT_BAD_INPUT
-    bag.parent.mkdir(parents=True, exist_ok=True)
+    effective, bag = checked.scenario, checked.bag
 
     from esd_ros.bag_reader import BagReadError
     from esd_ros.launcher import (
@@ -56,7 +40,7 @@ def command_launch(args: argparse.Namespace) -> int:
 
     mode = RunMode.parse(args.mode)
     options = LaunchOptions(
-        scenario=str(resolve_scenario_path(args.scenario).resolve()),
+        scenario=str(checked.scenario_path.resolve()),
         bag=bag,
         mode=mode,
         duration=args.duration,
@@ -113,21 +97,7 @@ def register(commands: argparse._SubParsersAction) -> None:
         'process in order (recorder last), verify the bag. '
         'Exit 0 safe, 1 unsafe, 2 bad input, 3 a node died or the graph failed, 130 interrupted.',
     )
-    launch.add_argument('scenario', nargs='?', default=DEFAULT_SCENARIO,
-                        help='scenario file or bundled name (scenario1..scenario4; default '
-                        f'{DEFAULT_SCENARIO})')
-    launch.add_argument('--mode', choices=['realtime', 'lockstep'], default='realtime',
-                        help='realtime: wall-clock plant timer, as on a robot (default); '
-                        'lockstep: simulated time, the plant steps on each command')
-    launch.add_argument('--duration', type=positive_float, default=None,
-                        help='run length in s (realtime: wall time from the connected graph; '
-                        "lockstep: simulated); default: the scenario's, or path time + 2 s")
-    launch.add_argument('--alpha', type=positive_float, default=None,
-                        help="CBF gain in 1/s (default: the scenario's)")
-    launch.add_argument('--bag', default=None,
-                        help='output bag directory (default: bags/<scenario>-<UTC timestamp>)')
-    launch.add_argument('--rate', type=positive_float, default=1000.0,
-                        help='plant rate in Hz (default 1000)')
+    add_run_arguments(launch, default_mode='realtime')
     launch.add_argument('--log-dir', default=None,
                         help="directory of the nodes' log files (default: <bag>-logs)")
     launch.set_defaults(handler=command_launch)

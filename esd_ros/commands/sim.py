@@ -3,76 +3,40 @@
 from __future__ import annotations
 
 import argparse
-import datetime as dt
-from pathlib import Path
 
 from esd_ros.commands.common import (
-    DEFAULT_SCENARIO,
     EXIT_BAD_INPUT,
     EXIT_INTERRUPTED,
     EXIT_RUN_FAILED,
+    BadRunInput,
+    add_run_arguments,
+    check_run_input,
     error,
-    positive_float,
 )
-
-DEFAULT_BAG_ROOT = Path('bags')
-
-
-def default_bag_path(scenario_name: str, *, root: Path = DEFAULT_BAG_ROOT) -> Path:
-    """
-    Choose the default bag directory of a run.
-
-    :param scenario_name: the scenario's name.
-    :param root: where run bags go.
-    :return: ``bags/<scenario>-<UTC timestamp>`` (with a suffix if that exists already).
-    """
-    stamp = dt.datetime.now(dt.UTC).strftime('%Y%m%dT%H%M%SZ')
-    path = root / f'{scenario_name}-{stamp}'
-    suffix = 1
-    while path.exists():
-        suffix += 1
-        path = root / f'{scenario_name}-{stamp}-{suffix}'
-    return path
 
 
 def command_sim(args: argparse.Namespace) -> int:
     """Run the whole node graph in one process, record the bag, print the verdict."""
-    from esd_ros.bag_writer import BagPathError, check_bag_path
     from esd_ros.executors import ExecutorKind
     from esd_ros.model.disturbance import DisturbanceSpecError, parse_disturbance
-    from esd_ros.model.robot import EndoscopeRobot, UnreachableError
-    from esd_ros.model.scenario import ScenarioError, load_scenario, resolve_scenario_path
     from esd_ros.nodes.common import RunMode
 
-    try:
-        scenario = load_scenario(args.scenario)
-        effective = scenario.with_overrides(alpha=args.alpha, duration=args.duration)
-    except ScenarioError as err:
-        error(str(err))
-        return EXIT_BAD_INPUT
     try:
         disturbance = parse_disturbance(args.disturbance)
     except DisturbanceSpecError as err:
         error(f'--disturbance: {err}')
         return EXIT_BAD_INPUT
     try:
-        EndoscopeRobot().inverse_kinematics(effective.start)
-    except UnreachableError as err:
-        error(f'{scenario.source}: start: not reachable by the endoscope: {err}')
+        checked = check_run_input(args)
+    except BadRunInput:
         return EXIT_BAD_INPUT
-    bag = Path(args.bag) if args.bag else default_bag_path(effective.name)
-    try:
-        check_bag_path(bag)
-    except BagPathError as err:
-        error(str(err))
-        return EXIT_BAD_INPUT
-    bag.parent.mkdir(parents=True, exist_ok=True)
+    effective, bag = checked.scenario, checked.bag
 
     from esd_ros.graph import GraphError, GraphOptions, InProcessGraph
     from esd_ros.verify import BagReadError, format_report, verify_bag
 
     options = GraphOptions(
-        scenario=str(resolve_scenario_path(args.scenario)),
+        scenario=str(checked.scenario_path),
         bag=bag,
         mode=RunMode.parse(args.mode),
         executor=ExecutorKind.parse(args.executor),
@@ -127,20 +91,7 @@ def register(commands: argparse._SubParsersAction) -> None:
         'recorder in one process, record every topic to MCAP, verify the bag. '
         'Exit 0 safe, 1 unsafe, 2 bad input, 3 the graph failed.',
     )
-    sim.add_argument('scenario', nargs='?', default=DEFAULT_SCENARIO,
-                     help='scenario file or bundled name (scenario1..scenario4; default '
-                     f'{DEFAULT_SCENARIO})')
-    sim.add_argument('--mode', choices=['lockstep', 'realtime'], default='lockstep',
-                     help='lockstep: simulated time, as fast as the graph runs (default); '
-                     'realtime: fixed-rate timers on wall time for the duration')
-    sim.add_argument('--duration', type=positive_float, default=None,
-                     help="run length in s (default: the scenario's, or path time + 2 s)")
-    sim.add_argument('--alpha', type=positive_float, default=None,
-                     help="CBF gain in 1/s (default: the scenario's)")
-    sim.add_argument('--bag', default=None,
-                     help='output bag directory (default: bags/<scenario>-<UTC timestamp>)')
-    sim.add_argument('--rate', type=positive_float, default=1000.0,
-                     help='plant rate in Hz (default 1000)')
+    add_run_arguments(sim, default_mode='lockstep')
     sim.add_argument('--executor', choices=['events', 'single'], default='events',
                      help='rclpy executor (default events, driven by spin_once)')
     sim.add_argument('--disturbance', default='none',

@@ -13,10 +13,10 @@ from esd_ros.commands.common import (
     EXIT_RUN_FAILED,
     EXIT_SAFE,
     EXIT_UNSAFE,
+    default_bag_path,
     error,
     positive_float,
 )
-from esd_ros.commands.sim import default_bag_path
 
 DEFAULT_SWEEP_ROOT = Path('bags')
 TABLE_FILE = 'sweep.txt'
