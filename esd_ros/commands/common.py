@@ -31,6 +31,17 @@ def error(message: str) -> None:
     print(f'esd: error: {message}', file=sys.stderr)
 
 
+def _bounded_float(text: str, *, allow_zero: bool) -> float:
+    try:
+        value = float(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f'{text!r} is not a number') from err
+    if not math.isfinite(value) or value < 0.0 or (value == 0.0 and not allow_zero):
+        bound = '>= 0' if allow_zero else '> 0'
+        raise argparse.ArgumentTypeError(f'must be a finite number {bound}, got {text!r}')
+    return value
+
+
 def positive_float(text: str) -> float:
     """
     Parse a finite number > 0 (argparse type).
@@ -39,14 +50,18 @@ def positive_float(text: str) -> float:
     :return: the number.
     :raises argparse.ArgumentTypeError: naming the argument.
     """
-    try:
-        value = float(text)
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(f'{text!r} is not a number') from err
-    if not (value > 0.0 and math.isfinite(value)):
-        raise argparse.ArgumentTypeError(f'must be a finite number > 0, got {text!r}')
-    return value
+    return _bounded_float(text, allow_zero=False)
 
+
+def non_negative_float(text: str) -> float:
+    """
+    Parse a finite number >= 0 (argparse type).
+
+    :param text: the argument.
+    :return: the number.
+    :raises argparse.ArgumentTypeError: naming the argument.
+    """
+    return _bounded_float(text, allow_zero=True)
 
 class BadRunInput(Exception):
     """A run's input was rejected; the message has been printed."""

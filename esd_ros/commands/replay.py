@@ -6,26 +6,15 @@ import argparse
 import signal
 import threading
 
-from esd_ros.commands.common import EXIT_BAD_INPUT, EXIT_INTERRUPTED, error, positive_float
+from esd_ros.commands.common import (
+    EXIT_BAD_INPUT,
+    EXIT_INTERRUPTED,
+    error,
+    non_negative_float,
+    positive_float,
+)
 
 EXIT_DONE = 0
-
-
-def non_negative_float(text: str) -> float:
-    """
-    Parse a finite number >= 0 (argparse type).
-
-    :param text: the argument.
-    :return: the number.
-    :raises argparse.ArgumentTypeError: naming the argument.
-    """
-    try:
-        value = float(text)
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(f'{text!r} is not a number') from err
-    if not 0.0 <= value < float('inf'):
-        raise argparse.ArgumentTypeError(f'must be a finite number >= 0, got {text!r}')
-    return value
 
 
 def command_replay(args: argparse.Namespace) -> int:

@@ -305,6 +305,25 @@ class LoopSettings:
         return self.mode is RunMode.REALTIME
 
 
+def realtime_timer(
+    node: Node, settings: LoopSettings, callback: Callable[[int], None]
+) -> FixedRateTimer | None:
+    """
+    Create a node's realtime loop timer (None in lockstep, where topic events drive it).
+
+    :param node: the node.
+    :param settings: its loop settings.
+    :param callback: the tick, called with the scheduled time (ns).
+    :return: the timer, started when the node autostarts.
+    """
+    if not settings.realtime:
+        return None
+    timer = FixedRateTimer(node, settings.period_ns, settings.phase, callback)
+    if settings.autostart:
+        timer.start()
+    return timer
+
+
 def declare_loop_settings(
     node: Node,
     guard: ParameterGuard,

@@ -51,6 +51,7 @@ from esd_ros.nodes.common import (
     declare,
     declare_loop_settings,
     in_range,
+    realtime_timer,
     run_node,
     worst_level,
 )
@@ -154,13 +155,7 @@ class PlannerNode(Node):
             max_trail_points=trail_points,
         )
         self.publish_static()
-        self._timer: FixedRateTimer | None = None
-        if self.settings.realtime:
-            self._timer = FixedRateTimer(
-                self, self.settings.period_ns, self.settings.phase, self.on_timer
-            )
-            if self.settings.autostart:
-                self._timer.start()
+        self._timer = realtime_timer(self, self.settings, self.on_timer)
         guard.activate()
         unsafe = self.cut_planner.unsafe_marking_points
         self.get_logger().info(

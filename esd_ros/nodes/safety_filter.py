@@ -57,6 +57,7 @@ from esd_ros.nodes.common import (
     declare,
     declare_loop_settings,
     in_range,
+    realtime_timer,
     run_node,
 )
 from esd_ros.topics import (
@@ -163,13 +164,7 @@ class SafetyFilterNode(Node):
         self.last_status = FilterNodeStatus.NOMINAL
         self.last_alpha = alpha  # the alpha of the last QP solved
         self._last_solve_time_s = 0.0
-        self._timer: FixedRateTimer | None = None
-        if self.settings.realtime:
-            self._timer = FixedRateTimer(
-                self, self.settings.period_ns, self.settings.phase, self.on_timer
-            )
-            if self.settings.autostart:
-                self._timer.start()
+        self._timer = realtime_timer(self, self.settings, self.on_timer)
         guard.activate()
         self.get_logger().info(
             f'safe set of {self.safe_set.size} constraints ({", ".join(self.safe_set.labels)}), '

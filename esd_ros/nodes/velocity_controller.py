@@ -48,6 +48,7 @@ from esd_ros.nodes.common import (
     check_stamp,
     declare,
     declare_loop_settings,
+    realtime_timer,
     run_node,
     worst_level,
 )
@@ -120,13 +121,7 @@ class VelocityControllerNode(Node):
         self._timeout_ns = self.settings.input_timeout_ns
         self._used_state_ns: int | None = None
         self._repeat_ticks = 0
-        self._timer: FixedRateTimer | None = None
-        if self.settings.realtime:
-            self._timer = FixedRateTimer(
-                self, self.settings.period_ns, self.settings.phase, self.on_timer
-            )
-            if self.settings.autostart:
-                self._timer.start()
+        self._timer = realtime_timer(self, self.settings, self.on_timer)
         guard.activate()
 
     @property
