@@ -39,6 +39,7 @@ from esd_ros.bag_reader import (
     BagReadError,
     Keep,
     TopicInfo,
+    TopicRecords,
     first_string,
     leading_stamps_ns,
     stamped_vectors,
@@ -738,16 +739,26 @@ def _keep_policy(reader: BagReader):
     return keep
 
 
-def _series(
+def _typed_records(
     contents: BagContents, topic: str, type_name: str, notes: list[str]
-) -> StampedSeries | None:
-    """Decode an optional stamped vector topic; None (and a note) when absent or unusable."""
+) -> TopicRecords | None:
+    """Return an optional topic's records; None (and a note) when absent or of another type."""
     records = contents.topics.get(topic)
     if records is None or not records.data:
         return None
     if records.info.type_name != type_name:
         notes.append(f'{topic}: expected {type_name}, the bag has '
                      f'{records.info.type_name or "an untyped channel"}: not used')
+        return None
+    return records
+
+
+def _series(
+    contents: BagContents, topic: str, type_name: str, notes: list[str]
+) -> StampedSeries | None:
+    """Decode an optional stamped vector topic; None (and a note) when absent or unusable."""
+    records = _typed_records(contents, topic, type_name, notes)
+    if records is None:
         return None
     try:
         stamps, values = stamped_vectors(records.data, type_name, topic=topic)
@@ -759,12 +770,8 @@ def _series(
 
 def _reference_path(contents: BagContents, notes: list[str]) -> np.ndarray | None:
     """Decode the last /reference_path; None (and a note) when absent or unusable."""
-    records = contents.topics.get(REFERENCE_PATH)
-    if records is None or not records.data:
-        return None
-    if records.info.type_name != PATH_TYPE:
-        notes.append(f'{REFERENCE_PATH}: expected {PATH_TYPE}, the bag has '
-                     f'{records.info.type_name or "an untyped channel"}: not used')
+    records = _typed_records(contents, REFERENCE_PATH, PATH_TYPE, notes)
+    if records is None:
         return None
     try:
         message = contents.deserialize(REFERENCE_PATH, records.data[-1])

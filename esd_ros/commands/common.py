@@ -127,6 +127,26 @@ def default_bag_path(scenario_name: str, *, root: Path = DEFAULT_BAG_ROOT) -> Pa
     return path
 
 
+def print_verdict(report: Any, bag: Path, *, interrupted: bool, stopped: str) -> int:
+    """
+    Print a run's verification table and bag path; return the run's exit status.
+
+    :param report: the VerificationReport of the bag.
+    :param bag: the bag directory.
+    :param interrupted: whether SIGINT/SIGTERM ended the run.
+    :param stopped: what the interrupted message says was done.
+    :return: 130 when interrupted, else the verdict's 0 safe / 1 unsafe.
+    """
+    from esd_ros.verify import format_report
+
+    print(format_report(report))
+    print(f'bag: {bag}')
+    if interrupted:
+        print(f'interrupted: {stopped}')
+        return EXIT_INTERRUPTED
+    return report.exit_code
+
+
 def add_run_arguments(parser: argparse.ArgumentParser, *, default_mode: str) -> None:
     """
     Add the arguments `esd sim` and `esd launch` share.

@@ -7,12 +7,12 @@ from pathlib import Path
 
 from esd_ros.commands.common import (
     EXIT_BAD_INPUT,
-    EXIT_INTERRUPTED,
     EXIT_RUN_FAILED,
     BadRunInput,
     add_run_arguments,
     check_run_input,
     error,
+    print_verdict,
 )
 
 
@@ -36,7 +36,7 @@ def command_launch(args: argparse.Namespace) -> int:
         format_timing,
         measure_timing,
     )
-    from esd_ros.verify import format_report, verify_bag
+    from esd_ros.verify import verify_bag
 
     mode = RunMode.parse(args.mode)
     options = LaunchOptions(
@@ -75,12 +75,10 @@ def command_launch(args: argparse.Namespace) -> int:
     if stops:
         print(f'warning: stopping: {stops}')
     print(format_timing(timing))
-    print(format_report(report))
-    print(f'bag: {bag}')
-    if result.interrupted:
-        print('interrupted: every node was stopped and the bag closed with all it received')
-        return EXIT_INTERRUPTED
-    return report.exit_code
+    return print_verdict(
+        report, bag, interrupted=result.interrupted,
+        stopped='every node was stopped and the bag closed with all it received',
+    )
 
 
 def register(commands: argparse._SubParsersAction) -> None:

@@ -6,12 +6,12 @@ import argparse
 
 from esd_ros.commands.common import (
     EXIT_BAD_INPUT,
-    EXIT_INTERRUPTED,
     EXIT_RUN_FAILED,
     BadRunInput,
     add_run_arguments,
     check_run_input,
     error,
+    print_verdict,
 )
 
 
@@ -33,7 +33,7 @@ def command_sim(args: argparse.Namespace) -> int:
     effective, bag = checked.scenario, checked.bag
 
     from esd_ros.graph import GraphError, GraphOptions, InProcessGraph
-    from esd_ros.verify import BagReadError, format_report, verify_bag
+    from esd_ros.verify import BagReadError, verify_bag
 
     options = GraphOptions(
         scenario=str(checked.scenario_path),
@@ -71,12 +71,8 @@ def command_sim(args: argparse.Namespace) -> int:
     if result.loops:
         print(f'  plant physics: every period integrated, {result.dropped_periods} dropped '
               '(stalls of the process beyond its catch-up)')
-    print(format_report(report))
-    print(f'bag: {bag}')
-    if result.interrupted:
-        print('interrupted: the bag holds every message received until Ctrl-C')
-        return EXIT_INTERRUPTED
-    return report.exit_code
+    return print_verdict(report, bag, interrupted=result.interrupted,
+                         stopped='the bag holds every message received until Ctrl-C')
 
 
 def register(commands: argparse._SubParsersAction) -> None:
