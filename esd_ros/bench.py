@@ -10,8 +10,9 @@ Every figure is a median over repeated runs after a warm-up that is not counted:
   limiter, plant step with FK and J), and the speed of the whole pure-numpy sim;
 - the full node graph in one process in lockstep (sim seconds per wall second) per executor;
 - realtime at 1 kHz in one process (share of plant ticks within half a period of their slot) and
-  the latency from a plant state's stamp to the command computed from it, in one process and
-  across processes (the node executables, as `esd launch` starts them);
+  the latency from a plant state's stamp to the command computed from it arriving at the plant,
+  in one process and across processes (the node executables, as `esd launch` starts them),
+  from the controller's and the plant's command traces (their ``latency_trace`` parameter);
 - `esd verify` throughput on a 30 s lockstep bag.
 
 A section that cannot run (a missing feature, an error) reports its figures as ``None`` and says
@@ -532,59 +533,109 @@ def bench_verify(settings: BenchSettings, verify_bag: Any) -> dict[str, Any]:
     }
 
 
-def command_latencies_ms(bag: Path) -> np.ndarray:
+TRACE_SENT = 'sent'
+TRACE_RECEIVED = 'received'
+
+
+@dataclass(frozen=True)
+class CommandLatencies:
+    """The loop latency of each effort command matched between the two traces (ms)."""
+
+    total_ms: np.ndarray       # state stamp -> command received at the plant
+    compute_ms: np.ndarray     # state stamp -> command sent by the controller
+    transport_ms: np.ndarray   # sent -> received
+    sent: int                  # commands from a joint state the controller sent
+    unmatched: int             # of those, never received (or not uniquely matched)
+
+
+def command_latencies(controller_trace: Path, plant_trace: Path) -> CommandLatencies:
     """
-    Latency from each plant state's stamp to the command computed from it, from a realtime bag.
+    Match the commands the controller sent with those the plant received, by their floats.
 
-    The command (std_msgs/Float64MultiArray) carries no stamp: each /joint_command is matched to
-    the latest /joint_states recorded before it (the controller commands from the latest state,
-    once per new state), and only the first command after each new state counts. Its record time
-    stands for its arrival at the plant (the recorder and the plant both subscribe to it).
+    The two traces are the nodes' ``latency_trace`` files (esd_ros.nodes.common.CommandTrace):
+    the controller's line gives the stamp of the joint state each command was computed from,
+    the plant's the time it arrived. /joint_command has no header, so a command is identified
+    by its three efforts (exact ``repr`` floats); a value sent twice is ambiguous and dropped.
 
-    :param bag: a realtime bag (stamps and record times on this machine's system clock).
-    :return: latencies, ms (one per state that got a command).
+    :param controller_trace: the velocity_controller's trace.
+    :param plant_trace: the endoscope_plant's trace.
+    :return: per matched command, in ms.
+    :raises ValueError: naming the file and line of a malformed trace line.
     """
-    from esd_ros.bag_reader import BagReader, Keep, leading_stamps_ns
-    from esd_ros.topics import JOINT_COMMAND, JOINT_STATES
-
-    contents = BagReader(bag).read(
-        lambda info: Keep.HEAD if info.name == JOINT_STATES else Keep.NOTHING
+    sent: dict[tuple[str, str, str], tuple[int, int] | None] = {}
+    for key, fields in _trace_lines(controller_trace, TRACE_SENT, 3):
+        stamp_ns, sent_ns = fields
+        if stamp_ns < 0:
+            continue  # a zero-effort hold answers no state
+        sent[key] = None if key in sent else (stamp_ns, sent_ns)
+    totals, computes, transports = [], [], []
+    seen: set[tuple[str, str, str]] = set()
+    for key, (received_ns,) in _trace_lines(plant_trace, TRACE_RECEIVED, 2):
+        match = sent.get(key)
+        if match is None or key in seen:
+            continue
+        seen.add(key)
+        stamp_ns, sent_ns = match
+        totals.append(received_ns - stamp_ns)
+        computes.append(sent_ns - stamp_ns)
+        transports.append(received_ns - sent_ns)
+    return CommandLatencies(
+        total_ms=np.asarray(totals, dtype=float) / NS_PER_MS,
+        compute_ms=np.asarray(computes, dtype=float) / NS_PER_MS,
+        transport_ms=np.asarray(transports, dtype=float) / NS_PER_MS,
+        sent=len(sent),
+        unmatched=len(sent) - len(seen),
     )
-    states = contents.topics[JOINT_STATES]
-    stamps = leading_stamps_ns(states.data, topic=JOINT_STATES)
-    order = np.argsort(states.log_times_ns, kind='stable')
-    state_times, stamps = states.log_times_ns[order], stamps[order]
-    commands = np.sort(contents.topics[JOINT_COMMAND].log_times_ns)
-    latest = np.searchsorted(state_times, commands, side='right') - 1
-    usable = (latest >= 0) & (commands <= state_times[-1] + NS_PER_S / BENCH_RATE_HZ)
-    latest, commands = latest[usable], commands[usable]
-    first = np.ones(latest.size, dtype=bool)
-    first[1:] = latest[1:] != latest[:-1]  # the first command after each new state
-    return (commands[first] - stamps[latest[first]]) / NS_PER_MS
 
 
-# A realtime bag's stamps and record times share the system clock: a median gap beyond this
-# means the stamps are on another clock (simulated time), and no latency can be computed.
-MAX_PLAUSIBLE_LATENCY_MS = 10_000.0
+def _trace_lines(path: Path, kind: str, numbers: int):  # noqa: ANN202 (a generator)
+    with path.open(encoding='ascii') as lines:
+        for number, line in enumerate(lines, start=1):
+            fields = line.rstrip('\n').split(',')
+            if len(fields) != 4 + numbers - 1 or fields[0] != kind:
+                raise ValueError(f'{path}:{number}: not a {kind!r} trace line: {line!r}')
+            try:
+                yield tuple(fields[1:4]), tuple(int(field) for field in fields[4:])
+            except ValueError as err:
+                raise ValueError(f'{path}:{number}: bad time in {line!r}') from err
 
 
-def _latency_figures(bag: Path, suffix: str) -> dict[str, Any]:
-    latencies = command_latencies_ms(bag)
-    if latencies.size == 0:
-        return {f'latency_p99_ms_{suffix}': None,
-                f'latency_{suffix}_error': 'no command matched a plant state in the bag'}
-    median = float(np.median(latencies))
-    if not 0.0 <= median <= MAX_PLAUSIBLE_LATENCY_MS:
-        return {f'latency_p99_ms_{suffix}': None,
-                f'latency_{suffix}_error': f'plant stamps are not on the record clock '
-                f'(median record time - stamp {median:.3g} ms): not a realtime run on wall time'}
-    p50, p99, top = np.percentile(latencies, [50, 99, 100])
+def trace_parameters(trace_dir: Path) -> dict[str, dict[str, Any]]:
+    """:return: the node parameters that make the controller and the plant trace commands."""
     return {
-        f'latency_p99_ms_{suffix}': round(float(p99), 3),
-        f'latency_p50_ms_{suffix}': round(float(p50), 3),
-        f'latency_max_ms_{suffix}': round(float(top), 3),
-        f'latency_samples_{suffix}': int(latencies.size),
+        'velocity_controller': {'latency_trace': str(trace_dir / 'velocity_controller.csv')},
+        'endoscope_plant': {'latency_trace': str(trace_dir / 'endoscope_plant.csv')},
     }
+
+
+# Commands sent but never matched at the plant beyond this share mean the traces do not
+# describe the run (a node that died, a lossy link): no latency is reported then.
+MAX_UNMATCHED_SHARE = 0.05
+
+
+def _latency_figures(trace_dir: Path, suffix: str) -> dict[str, Any]:
+    parameters = trace_parameters(trace_dir)
+    latencies = command_latencies(
+        Path(parameters['velocity_controller']['latency_trace']),
+        Path(parameters['endoscope_plant']['latency_trace']),
+    )
+    out: dict[str, Any] = {
+        f'latency_samples_{suffix}': int(latencies.total_ms.size),
+        f'latency_unmatched_{suffix}': latencies.unmatched,
+    }
+    if latencies.total_ms.size == 0 or latencies.unmatched > MAX_UNMATCHED_SHARE * latencies.sent:
+        out[f'latency_p99_ms_{suffix}'] = None
+        out[f'latency_{suffix}_error'] = (
+            f'{latencies.total_ms.size} commands matched, {latencies.unmatched} of '
+            f'{latencies.sent} sent never matched at the plant')
+        return out
+    for name, values in (('', latencies.total_ms), ('compute_', latencies.compute_ms),
+                         ('transport_', latencies.transport_ms)):
+        p50, p99, top = np.percentile(values, [50, 99, 100])
+        out[f'latency_{name}p99_ms_{suffix}'] = round(float(p99), 3)
+        out[f'latency_{name}p50_ms_{suffix}'] = round(float(p50), 3)
+        out[f'latency_{name}max_ms_{suffix}'] = round(float(top), 3)
+    return out
 
 
 def bench_realtime(settings: BenchSettings, work_dir: Path) -> dict[str, Any]:
@@ -604,9 +655,12 @@ def bench_realtime(settings: BenchSettings, work_dir: Path) -> dict[str, Any]:
     if realtime is None:
         raise RuntimeError('this build has no realtime mode (RunMode.REALTIME)')
     bag = work_dir / 'realtime-inprocess'
+    traces = work_dir / 'realtime-inprocess-traces'
+    traces.mkdir()
     result = _graph_run(GraphOptions(
         scenario=str(resolve_scenario_path(BENCH_SCENARIO)), bag=bag, mode=realtime,
         rate_hz=BENCH_RATE_HZ, duration=settings.realtime_s,
+        node_parameters=trace_parameters(traces),
     ))
     loops = {loop.node: loop for loop in result.loops}
     plant = loops.get('endoscope_plant')
@@ -619,7 +673,7 @@ def bench_realtime(settings: BenchSettings, work_dir: Path) -> dict[str, Any]:
         'realtime_late_share_by_node': {name: round(loop.late_share, 5)
                                         for name, loop in loops.items()},
     }
-    out.update(_latency_figures(bag, 'inprocess'))
+    out.update(_latency_figures(traces, 'inprocess'))
     return out
 
 
@@ -636,15 +690,18 @@ def bench_crossprocess(settings: BenchSettings, work_dir: Path) -> dict[str, Any
     from esd_ros.nodes.common import RunMode
 
     bag = work_dir / 'realtime-crossprocess'
+    traces = work_dir / 'realtime-crossprocess-traces'
+    traces.mkdir()
     launched = Launcher(
         LaunchOptions(scenario=str(resolve_scenario_path(BENCH_SCENARIO)), bag=bag,
                       mode=RunMode.REALTIME, rate_hz=BENCH_RATE_HZ,
-                      duration=settings.crossprocess_s),
+                      duration=settings.crossprocess_s,
+                      node_parameters=trace_parameters(traces)),
         output=io.StringIO(),  # stdout carries only the JSON line
     ).run()
     if launched.interrupted:
         raise RuntimeError('the cross-process run was interrupted')
-    out = _latency_figures(bag, 'crossprocess')
+    out = _latency_figures(traces, 'crossprocess')
     out['crossprocess_connect_s'] = round(launched.connect_seconds, 2)
     return out
 

@@ -24,9 +24,10 @@ from rclpy.context import Context
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerOptions
+from rclpy.time_source import TimeSource
 
 from esd_ros.executors import ExecutorKind, make_executor
-from esd_ros.nodes.common import RunMode
+from esd_ros.nodes.common import CountedPublisher, PublishTap, RunMode
 from esd_ros.nodes.endoscope_plant import EndoscopePlantNode
 from esd_ros.nodes.planner import PlannerNode
 from esd_ros.nodes.recorder import RecorderNode
@@ -56,6 +57,11 @@ class GraphOptions:
     log_level: str = 'warn'            # rcutils severity for the nodes' loggers
     connect_timeout_s: float = DEFAULT_CONNECT_TIMEOUT_S
     stall_timeout_s: float = DEFAULT_STALL_TIMEOUT_S
+    # Record the per-tick topics at their publishers (and, in lockstep, set every node's clock
+    # from the plant's /clock in the process) instead of through DDS subscriptions: the same
+    # bag for ~45 % less work per tick. Off: the recorder also hears publishers outside this
+    # process (a test or a tool injecting messages on the graph's topics).
+    record_at_publishers: bool = True
 
 
 @dataclass(frozen=True)
@@ -96,6 +102,25 @@ def _overrides(values: dict[str, Any]) -> list[Parameter]:
     return [Parameter(name, value=value) for name, value in values.items()]
 
 
+def _record_tap(record: Callable[[bytes], None]) -> PublishTap:
+    def tap(msg: Any, serialized: bytes) -> None:
+        record(serialized)
+
+    return tap
+
+
+def _clock_tap(clock_source: TimeSource, record: Callable[[bytes], None] | None) -> PublishTap:
+    # The clocks move before /clock itself is recorded: it is recorded at its own time.
+    set_clocks = clock_source.clock_callback
+
+    def tap(msg: Any, serialized: bytes) -> None:
+        set_clocks(msg)
+        if record is not None:
+            record(serialized)
+
+    return tap
+
+
 class InProcessGraph:
     """planner, safety_filter, velocity_controller, endoscope_plant and recorder in one process."""
 
@@ -116,6 +141,7 @@ class InProcessGraph:
         )
         self.nodes: list[Node] = []
         self.executor = None
+        self._clock_subscribers = 0
         self._stop_requested = False
         try:
             self._create_nodes()
@@ -165,20 +191,76 @@ class InProcessGraph:
         self.planner = build(
             PlannerNode, {**common, **scenario, **alpha, **planner_duration}, 'planner'
         )
+        if lockstep:
+            self._clock_subscribers = len(self.nodes) - 1  # all but the plant are on sim time
+        if options.record_at_publishers:
+            self._record_at_publishers()
         self.executor = make_executor(options.executor, context=self.context)
         for node in self.nodes:
             self.executor.add_node(node)
 
+    def _record_at_publishers(self) -> None:
+        """
+        Record every topic whose publishers here have sent nothing yet at those publishers.
+
+        The latched topics (published while the nodes were built) stay on their subscriptions.
+        In lockstep the plant's /clock then also sets the clocks of the other nodes directly,
+        through one rclpy TimeSource, instead of one /clock delivery per node and tick; each
+        clock changes at the same point of the tick's causal order as with its own subscription
+        (before anything computed from the new state), so stamps and record times are the same.
+        """
+        publishers: dict[str, list[CountedPublisher]] = {}
+        for node in self.nodes:
+            for topic, publisher in getattr(node, 'publishers_by_topic', {}).items():
+                publishers.setdefault(topic, []).append(publisher)
+        clock_untouched = CLOCK in publishers and not any(
+            sender.count for sender in publishers[CLOCK])
+        shared_clock = (self._share_sim_clock()
+                        if self.options.mode is RunMode.LOCKSTEP and clock_untouched else None)
+        for topic, senders in publishers.items():
+            if any(sender.count for sender in senders):
+                continue
+            record = self.recorder.record_at_publisher(topic)
+            if topic == CLOCK and shared_clock is not None:
+                tap = _clock_tap(shared_clock, record)
+            elif record is None:
+                continue
+            else:
+                tap = _record_tap(record)
+            for sender in senders:
+                sender.set_tap(tap)
+
+    def _share_sim_clock(self) -> TimeSource | None:
+        """
+        Move the sim-time nodes' clocks from their own /clock subscriptions to one TimeSource.
+
+        :return: the TimeSource the /clock tap feeds, or None where this rclpy has no per-node
+            TimeSource to detach (each node then keeps its subscription).
+        """
+        sources = [getattr(node, '_time_source', None) for node in self.nodes
+                   if node is not self.plant]
+        if any(not isinstance(source, TimeSource) for source in sources):
+            return None
+        shared = TimeSource()  # no node: it subscribes to nothing, the /clock tap feeds it
+        shared.ros_time_is_active = True
+        for node, source in zip(
+            [node for node in self.nodes if node is not self.plant], sources, strict=True
+        ):
+            # rclpy has no public accessor for a node's TimeSource; detach_node() destroys its
+            # /clock subscription and leaves the clock on sim time (use_sim_time stays true).
+            source.detach_node()
+            shared.attach_clock(node.get_clock())
+        self._clock_subscribers = 0
+        return shared
+
     def _expected_subscriptions(self) -> dict[str, int]:
-        recorded = set(self.recorder.message_counts)
+        recorded = set(self.recorder.subscribed_topics)
         expected = {
             name: len(spec.subscribers) + (name in recorded) for name, spec in TOPICS.items()
         }
         if self.options.mode is RunMode.LOCKSTEP:
-            # every sim-time node's TimeSource subscribes to /clock
-            expected[CLOCK] += sum(
-                1 for node in self.nodes if node is not self.plant
-            )
+            # every sim-time node's TimeSource subscribes to /clock, unless they share one
+            expected[CLOCK] += self._clock_subscribers
         expected[DIAGNOSTICS] = int(DIAGNOSTICS in recorded)
         return expected
 

@@ -23,9 +23,9 @@ class GraphRuns:
         self._runs: dict[tuple, tuple] = {}
 
     def get(self, scenario: str, *, alpha: float | None = None, duration: float | None = None,
-            tag: str = '') -> tuple:
+            tag: str = '', record_at_publishers: bool = True) -> tuple:
         """Return (bag path, GraphRunResult) of a lockstep run, running it the first time."""
-        key = (scenario, alpha, duration, tag)
+        key = (scenario, alpha, duration, tag, record_at_publishers)
         if key not in self._runs:
             from esd_ros.executors import ExecutorKind
             from esd_ros.graph import GraphOptions, InProcessGraph
@@ -38,6 +38,7 @@ class GraphRuns:
                 executor=ExecutorKind.EVENTS,
                 alpha=alpha,
                 duration=duration,
+                record_at_publishers=record_at_publishers,
             )
             with InProcessGraph(options) as graph:
                 result = graph.run()

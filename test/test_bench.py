@@ -42,6 +42,10 @@ def test_quick_bench_prints_every_figure_as_one_json_line(tmp_path) -> None:
     for key, reasons in REASONS.items():
         if result[key] is None:
             assert any(isinstance(result.get(reason), str) for reason in reasons), (key, result)
+    # The in-process latency comes from the nodes' command traces, matched command by command.
+    assert result['latency_p99_ms_inprocess'] is not None, result
+    assert result['latency_samples_inprocess'] > 0
+    assert result['latency_p50_ms_inprocess'] <= result['latency_p99_ms_inprocess']
     # Correctness figures that come with the timing: the solvers agree on every input.
     assert result['filter_max_deviation_exact_vs_osqp'] <= 1e-9
     assert result['filter_status_disagreements'] == 0
@@ -52,3 +56,45 @@ def test_quick_bench_prints_every_figure_as_one_json_line(tmp_path) -> None:
     assert lines[:-1] == []
     # The work directory holds what ran (bags of the graph runs).
     assert (tmp_path / 'work' / 'lockstep-events').is_dir()
+
+
+def _write_traces(tmp_path, sent_lines: list[str], received_lines: list[str]) -> tuple:
+    controller, plant = tmp_path / 'controller.csv', tmp_path / 'plant.csv'
+    controller.write_text(''.join(f'{line}\n' for line in sent_lines))
+    plant.write_text(''.join(f'{line}\n' for line in received_lines))
+    return controller, plant
+
+
+def test_command_latencies_match_commands_by_their_floats(tmp_path) -> None:
+    """Pair each received command with the state it answers, whatever was lost or reordered."""
+    from esd_ros.bench import command_latencies
+
+    controller, plant = _write_traces(tmp_path, [
+        'sent,0.1,0.2,0.3,1000000,1750000',     # state at 1 ms, sent at 1.75 ms
+        'sent,0.0,0.0,0.0,-1,2750000',          # a hold answers no state
+        'sent,0.4,0.5,0.6,2000000,3750000',     # never arrives
+        'sent,0.7,0.8,0.9,3000000,4750000',
+    ], [
+        'received,0.7,0.8,0.9,4800000',          # arrives first
+        'received,0.0,0.0,0.0,2800000',
+        'received,0.1,0.2,0.3,1900000',
+        'received,0.1,0.2,0.3,9900000',          # a duplicate delivery counts once
+    ])
+    latencies = command_latencies(controller, plant)
+    assert latencies.sent == 3
+    assert latencies.unmatched == 1
+    assert sorted(latencies.total_ms.tolist()) == [0.9, 1.8]
+    assert sorted(latencies.compute_ms.tolist()) == [0.75, 1.75]
+    assert sorted(latencies.transport_ms.tolist()) == [0.05, 0.15]
+
+
+def test_command_latencies_name_the_bad_line(tmp_path) -> None:
+    """Reject a malformed trace line with its file and line number."""
+    import pytest
+
+    from esd_ros.bench import command_latencies
+
+    controller, plant = _write_traces(
+        tmp_path, ['sent,0.1,0.2,0.3,1000000,1750000'], ['received,0.1,0.2,0.3,soon'])
+    with pytest.raises(ValueError, match=r'plant\.csv:1: bad time'):
+        command_latencies(controller, plant)

@@ -131,3 +131,24 @@ def test_two_runs_give_identical_messages(graph_runs) -> None:
     assert set(first_contents) == set(second_contents)
     for topic, messages in first_contents.items():
         assert messages == second_contents[topic], topic
+
+
+def test_recording_at_the_publishers_gives_the_subscribers_bag(graph_runs) -> None:
+    """Record the same messages at the same record times at the publishers as by subscribing."""
+    tapped, tapped_result = graph_runs.get('scenario4', duration=1.0, tag='-tapped')
+    subscribed, subscribed_result = graph_runs.get(
+        'scenario4', duration=1.0, tag='-subscribed', record_at_publishers=False
+    )
+    assert tapped_result.message_counts == subscribed_result.message_counts
+    timed: list[dict[str, list]] = []
+    for bag in (tapped, subscribed):
+        by_topic: dict[str, list] = defaultdict(list)
+        for topic, log_time_ns, message in iter_messages(bag):
+            if topic == DIAGNOSTICS:
+                for status in message.status:  # all but the wall-clock solve times
+                    status.values = [kv for kv in status.values if not kv.key.endswith('_us')]
+            by_topic[topic].append((log_time_ns, repr(message)))
+        timed.append(by_topic)
+    assert set(timed[0]) == set(timed[1])
+    for topic, messages in timed[0].items():
+        assert messages == timed[1][topic], topic

@@ -403,3 +403,18 @@ def test_topic_table_cadences_match_the_per_tick_and_latched_lists() -> None:
     assert set(LATCHED_TOPICS) == {'/scenario', '/reference_path'}
     assert TOPICS[MARKERS].qos_class is QosClass.LATCHED
     assert TOPICS[MARKERS].cadence is Cadence.PERIODIC
+
+
+def test_log_throttle_lets_one_message_through_per_period() -> None:
+    """Pass the first message, hold the next ones until the period is over."""
+    import time
+
+    from esd_ros.nodes.common import LogThrottle
+
+    throttle = LogThrottle(period_s=0.05)
+    assert throttle.due()
+    assert not throttle.due()
+    deadline = time.monotonic() + 5.0
+    while not throttle.due():
+        assert time.monotonic() < deadline, 'the throttle never opened again'
+    assert not throttle.due()

@@ -28,6 +28,7 @@ import enum
 import inspect
 import math
 import sys
+import time
 from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -44,6 +45,7 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.impl.implementation_singleton import rclpy_implementation
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.serialization import serialize_message
 
 from esd_ros.executors import ExecutorKind, make_executor
 from esd_ros.exit_codes import EXIT_BAD_INPUT, EXIT_SAFE
@@ -55,6 +57,8 @@ from esd_ros.model.timebase import NANOSECONDS_PER_SECOND, period_ns
 from esd_ros.topics import DIAGNOSTICS, publisher_qos
 
 RCLError = rclpy_implementation.RCLError
+# Called with (message, serialized bytes) after each publish (the in-process recording).
+PublishTap = Callable[[Any, bytes], None]
 DEFAULT_SCENARIO = 'scenario3'
 DEFAULT_DIAGNOSTICS_PERIOD_S = 1.0
 DEFAULT_INPUT_TIMEOUT_S = 0.05   # s: an input older than this is stale (fail-closed output)
@@ -490,6 +494,8 @@ class FixedRateTimer:
         """
         self._node = node
         self._clock = node.get_clock()
+        # The rcl clock itself: Clock.now() wraps the reading in two Python objects per tick.
+        self._read_clock = self._clock.handle.get_now
         self.period_ns = period_ns
         self.offset_ns = round(phase * period_ns) % period_ns
         self._callback = callback
@@ -530,7 +536,7 @@ class FixedRateTimer:
             self._timer = None
 
     def _on_timer(self) -> None:
-        now_ns = self._clock.now().nanoseconds
+        now_ns = self._read_clock().nanoseconds
         on_grid = self._next_on_grid
         self._next_on_grid = self._align(now_ns)
         if on_grid:  # the ticks before the timer is on its grid are not judged late
@@ -635,6 +641,37 @@ class LatestInput:
         return f'{(now_ns - self.stamp_ns) / 1e6:.1f}'
 
 
+# A message logged from a per-tick path at most this often.
+LOG_THROTTLE_PERIOD_S = 1.0
+
+
+class LogThrottle:
+    """
+    Let a log message through at most once per period of steady time, decided before formatting.
+
+    rclpy's own ``throttle_duration_sec`` identifies its caller with ``inspect`` on every call,
+    throttled or not (reading the source file: ~0.1 ms), too slow for a 1 kHz path that may
+    fail closed on every tick.
+    """
+
+    def __init__(self, period_s: float = LOG_THROTTLE_PERIOD_S) -> None:
+        """
+        Create the throttle (the first message passes).
+
+        :param period_s: shortest time between two messages (s).
+        """
+        self._period_ns = round(period_s * NANOSECONDS_PER_SECOND)
+        self._next_ns: int | None = None
+
+    def due(self) -> bool:
+        """:return: whether a message may be logged now (then the next one waits a period)."""
+        now_ns = time.monotonic_ns()
+        if self._next_ns is not None and now_ns < self._next_ns:
+            return False
+        self._next_ns = now_ns + self._period_ns
+        return True
+
+
 class RejectionCounter:
     """Counts rejected input messages per topic and reason, logging them throttled."""
 
@@ -647,6 +684,7 @@ class RejectionCounter:
         self._node = node
         self.counts: dict[str, int] = {}
         self.total = 0
+        self._log = LogThrottle()
 
     def count(self, error: InvalidMessageError) -> None:
         """
@@ -657,9 +695,8 @@ class RejectionCounter:
         key = f'rejected{error.topic.replace("/", "_")}_{error.rejection.value}'
         self.counts[key] = self.counts.get(key, 0) + 1
         self.total += 1
-        self._node.get_logger().error(
-            f'rejected input, safe output instead: {error}', throttle_duration_sec=1.0
-        )
+        if self._log.due():
+            self._node.get_logger().error(f'rejected input, safe output instead: {error}')
 
 
 def check_stamp(stamp_ns: int, now_ns: int, timeout_ns: int, topic: str) -> None:
@@ -677,6 +714,73 @@ def check_stamp(stamp_ns: int, now_ns: int, timeout_ns: int, topic: str) -> None
             topic, Rejection.STAMP,
             f'header.stamp {stamp_ns} ns is {(stamp_ns - now_ns) / 1e6:.1f} ms in the future'
         )
+
+
+class CommandTrace:
+    """
+    One CSV line per effort command sent or received, for measuring the loop's latency offline.
+
+    The velocity_controller writes ``sent,<e0>,<e1>,<e2>,<state stamp ns>,<send time ns>`` (the
+    stamp of the joint state the command was computed from, -1 for a zero-effort hold), the
+    endoscope_plant ``received,<e0>,<e1>,<e2>,<receive time ns>``; efforts in ``repr`` form, so
+    a command is matched by its exact floats whatever is lost or reordered between the two
+    (/joint_command has no header). Off (no file, no cost but one test) unless a path is given;
+    lines are buffered and written at :meth:`close` or when the buffer fills.
+    """
+
+    def __init__(self, path: str) -> None:
+        """
+        Open the trace file.
+
+        :param path: the CSV file to create (its directory must exist).
+        :raises ValueError: naming the path when it cannot be created.
+        """
+        try:
+            self._file = open(path, 'w', encoding='ascii')  # noqa: SIM115 (closed in close())
+        except OSError as err:
+            raise ValueError(f'latency_trace: cannot create {path!r}: {err}') from err
+        self.path = path
+
+    def sent(self, effort: Sequence[float], state_stamp_ns: int, sent_ns: int) -> None:
+        """
+        Trace a command sent.
+
+        :param effort: the efforts published.
+        :param state_stamp_ns: stamp of the joint state it answers (-1: none, a hold).
+        :param sent_ns: when it was published (node clock, ns).
+        """
+        e0, e1, e2 = effort
+        self._file.write(f'sent,{e0!r},{e1!r},{e2!r},{state_stamp_ns},{sent_ns}\n')
+
+    def received(self, effort: Sequence[float], received_ns: int) -> None:
+        """
+        Trace a command received.
+
+        :param effort: the efforts as received.
+        :param received_ns: when it arrived (node clock, ns).
+        """
+        if len(effort) == 3:
+            e0, e1, e2 = effort
+            self._file.write(f'received,{e0!r},{e1!r},{e2!r},{received_ns}\n')
+
+    def close(self) -> None:
+        """Write out and close (idempotent)."""
+        self._file.close()
+
+
+def open_command_trace(node: Node) -> CommandTrace | None:
+    """
+    Declare the ``latency_trace`` parameter of a node and open its trace if one is asked for.
+
+    :param node: the velocity_controller or the endoscope_plant.
+    :return: the trace, or None when the parameter is empty (the default).
+    """
+    path = declare(
+        node, 'latency_trace', '',
+        'CSV file to trace every effort command to, for offline latency measurement '
+        "(esd bench); '' = off", read_only=True,
+    )
+    return CommandTrace(path) if path else None
 
 
 class CountedPublisher:
@@ -697,6 +801,22 @@ class CountedPublisher:
                                                 publisher_qos(topic, depth=depth))
         self.topic = topic
         self.count = 0
+        self._tap: PublishTap | None = None
+
+    def set_tap(self, tap: PublishTap) -> None:
+        """
+        Also hand every message from now on, with its serialized bytes, to a callable.
+
+        The message is serialized once and the same bytes are published (rclpy's raw publish):
+        what the tap gets is exactly what the subscribers get, for ~2 us more per message.
+
+        :param tap: called with (message, serialized bytes) right after each publish.
+        :raises RuntimeError: if something was published already (the tap would miss it).
+        """
+        if self.count:
+            raise RuntimeError(f'{self.topic}: a tap must be set before the first publish '
+                               f'({self.count} messages sent)')
+        self._tap = tap
 
     def publish(self, msg: Any) -> None:
         """
@@ -704,7 +824,13 @@ class CountedPublisher:
 
         :param msg: the message (rclpy serializes it: reusing the object afterwards is safe).
         """
-        self._publisher.publish(msg)
+        tap = self._tap
+        if tap is None:
+            self._publisher.publish(msg)
+        else:
+            serialized = serialize_message(msg)
+            self._publisher.publish(serialized)
+            tap(msg, serialized)
         self.count += 1
 
     def get_subscription_count(self) -> int:

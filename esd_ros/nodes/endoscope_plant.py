@@ -62,6 +62,7 @@ from esd_ros.nodes.common import (
     declare,
     declare_loop_settings,
     in_range,
+    open_command_trace,
     run_node,
     worst_level,
 )
@@ -181,6 +182,7 @@ class EndoscopePlantNode(Node):
         self._pose_msg = PoseStamped()
         self._pose_msg.header.frame_id = BASE_FRAME
         self._command = LatestInput(JOINT_COMMAND)
+        self._trace = open_command_trace(self)
         self._received: tuple[tuple[int, np.ndarray | None], ...] = ((0, None), (0, None))
         self._rejections = RejectionCounter(self)
         self._zero_effort_steps = 0
@@ -292,6 +294,8 @@ class EndoscopePlantNode(Node):
 
     def on_joint_command(self, msg: Float64MultiArray) -> None:
         """Take the effort command; in lockstep it is this tick's, so step and publish."""
+        if self._trace is not None:
+            self._trace.received(msg.data, self.get_clock().now().nanoseconds)
         lockstep = self.mode is RunMode.LOCKSTEP
         try:
             effort = read_effort_command(msg, self._limits.effort, JOINT_COMMAND)
@@ -380,6 +384,11 @@ class EndoscopePlantNode(Node):
                 break
         if self._diagnostics.due(now_ns):
             self._report(now_ns)
+
+    def close(self) -> None:
+        """Close the latency trace, if any (idempotent)."""
+        if self._trace is not None:
+            self._trace.close()
 
     def _publish_state(self, stamp_ns: int) -> None:
         if self.mode is RunMode.LOCKSTEP:

@@ -4,15 +4,20 @@ recorder node: every topic of the contract, serialized as received, into a rosba
 Subscriptions are raw (CDR bytes straight to the writer, no deserialization), reliable and deep
 enough that a lockstep burst never drops a message; the bag is closed (MCAP summary and
 metadata.yaml written) at the end and on Ctrl-C, with every message received.
+
+In one process (esd_ros/graph.py) a topic can instead be recorded at its publishers
+(:meth:`RecorderNode.record_at_publisher`): the bytes they send, when they send them, without
+a delivery back through DDS (half the deliveries of a lockstep tick were the recorder's).
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
+from rclpy.subscription import Subscription
 
 from esd_ros.bag_writer import DEFAULT_FLUSH_PERIOD_S, BagWriter, Compression
 from esd_ros.nodes.common import declare, run_node
@@ -78,6 +83,8 @@ class RecorderNode(Node):
         self.message_counts: dict[str, int] = {}
         # Messages received per topic (the bag holds fewer where a topic is decimated).
         self.received_counts: dict[str, int] = {}
+        self._recorders: dict[str, Callable[[bytes], None]] = {}
+        self._topic_subscriptions: dict[str, Subscription] = {}
         for topic in topics:
             spec = specs[topic]
             qos = topic_qos(topic, depth=queue_depth)
@@ -85,22 +92,55 @@ class RecorderNode(Node):
             self.message_counts[topic] = 0
             self.received_counts[topic] = 0
             every = self._decimation if topic in decimated else 1
-            self.create_subscription(
-                spec.message_class, topic, self._make_callback(topic, connection, every), qos,
-                raw=True,
+            record = self._make_recorder(topic, connection, every)
+            self._recorders[topic] = record
+            self._topic_subscriptions[topic] = self.create_subscription(
+                spec.message_class, topic, record, qos, raw=True,
             )
         self.get_logger().info(f'recording {len(topics)} topics to {self.bag_path}')
 
-    def _make_callback(self, topic: str, connection: object, every: int):  # noqa: ANN202
-        def on_message(serialized: bytes) -> None:
-            received = self.received_counts[topic]
-            self.received_counts[topic] = received + 1
+    def _make_recorder(self, topic: str, connection: object,
+                       every: int) -> Callable[[bytes], None]:
+        received_counts, message_counts = self.received_counts, self.message_counts
+        write = self._writer.write
+        # The clock's rcl handle: Clock.now() builds two Python objects per call, and this runs
+        # once per recorded message (~2.5 us of the ~3 us); the time is the same reading.
+        read_clock = self.get_clock().handle.get_now
+
+        def record(serialized: bytes) -> None:
+            received = received_counts[topic]
+            received_counts[topic] = received + 1
             if received % every:
                 return
-            self._writer.write(connection, self.get_clock().now().nanoseconds, serialized)
-            self.message_counts[topic] += 1
+            write(connection, read_clock().nanoseconds, serialized)
+            message_counts[topic] += 1
 
-        return on_message
+        return record
+
+    @property
+    def subscribed_topics(self) -> tuple[str, ...]:
+        """:return: the topics recorded through a subscription of this node."""
+        return tuple(self._topic_subscriptions)
+
+    def record_at_publisher(self, topic: str) -> Callable[[bytes], None] | None:
+        """
+        Record a topic at its publishers in this process instead of through a subscription.
+
+        The subscription is destroyed; the publishers hand over each serialized message as they
+        send it (:meth:`esd_ros.nodes.common.CountedPublisher.set_tap`), recorded at the node
+        clock's time of sending. Call it before anything is published on the topic: what
+        publishers outside this process send is no longer recorded.
+
+        :param topic: a recorded topic.
+        :return: the callable taking the serialized bytes, or None if the topic is not recorded.
+        """
+        record = self._recorders.get(topic)
+        if record is None:
+            return None
+        subscription = self._topic_subscriptions.pop(topic, None)
+        if subscription is not None:
+            self.destroy_subscription(subscription)
+        return record
 
     @property
     def total_messages(self) -> int:

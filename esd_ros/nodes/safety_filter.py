@@ -50,6 +50,7 @@ from esd_ros.nodes.common import (
     FixedRateTimer,
     InputState,
     LatestInput,
+    LogThrottle,
     ParameterGuard,
     RejectionCounter,
     RunMode,
@@ -161,6 +162,7 @@ class SafetyFilterNode(Node):
         self._last_filtered_ns: int | None = None
         self.last_filtered_stamp_ns: int | None = None
         self._status_counts = {status: 0 for status in FilterNodeStatus}
+        self._hold_log = LogThrottle()
         self.last_status = FilterNodeStatus.NOMINAL
         self.last_alpha = alpha  # the alpha of the last QP solved
         self._last_solve_time_s = 0.0
@@ -263,10 +265,8 @@ class SafetyFilterNode(Node):
         self._status_counts[status] += 1
         self.last_status = status
         self.last_filtered_stamp_ns = stamp_ns
-        if status in HOLD_STATUSES:
-            self.get_logger().warning(
-                f'safety filter {status.name}: holding zero velocity', throttle_duration_sec=1.0
-            )
+        if status in HOLD_STATUSES and self._hold_log.due():
+            self.get_logger().warning(f'safety filter {status.name}: holding zero velocity')
         fill_twist(self._safe_msg, stamp_ns, velocity)
         self._safe_pub.publish(self._safe_msg)
         self._barrier_msg.data = values

@@ -48,6 +48,7 @@ from esd_ros.nodes.common import (
     check_stamp,
     declare,
     declare_loop_settings,
+    open_command_trace,
     realtime_timer,
     run_node,
     worst_level,
@@ -121,6 +122,7 @@ class VelocityControllerNode(Node):
         self._timeout_ns = self.settings.input_timeout_ns
         self._used_state_ns: int | None = None
         self._repeat_ticks = 0
+        self._trace = open_command_trace(self)
         self._timer = realtime_timer(self, self.settings, self.on_timer)
         guard.activate()
 
@@ -219,11 +221,19 @@ class VelocityControllerNode(Node):
         self._last_commanded_ns = stamp_ns
         self._command_msg.data = effort
         self._command_pub.publish(self._command_msg)
+        if self._trace is not None:
+            self._trace.sent(self._command_msg.data, -1 if zero else self._state.stamp_ns,
+                             self.get_clock().now().nanoseconds)
         self._commands += 1
         if zero:
             self._zero_commands += 1
         if self._diagnostics.due(stamp_ns):
             self._report(stamp_ns, zero)
+
+    def close(self) -> None:
+        """Close the latency trace, if any (idempotent)."""
+        if self._trace is not None:
+            self._trace.close()
 
     def _report(self, now_ns: int, zero: bool) -> None:
         warn = self._rejections.total or self._limited_commands
