@@ -484,6 +484,13 @@ def bench_lockstep(settings: BenchSettings, work_dir: Path) -> dict[str, Any]:
     out['lockstep_speed_factor'] = by_executor.get(default.value)
     out['lockstep_speed_factor_by_executor'] = by_executor
     out['lockstep_sim_seconds_by_executor'] = durations
+    # The recorder on DDS subscriptions (and every node on its own /clock subscription), as
+    # the graph ran before it recorded at the publishers: what that saves.
+    result = _graph_run(GraphOptions(
+        scenario=scenario, bag=work_dir / 'lockstep-subscribed', executor=default,
+        rate_hz=BENCH_RATE_HZ, duration=settings.rate_scaling_s, record_at_publishers=False,
+    ))
+    out['lockstep_speed_factor_recorder_subscribed'] = round(result.speed_factor, 3)
     # The same graph at other plant rates: the cost per tick hardly depends on the rate, so the
     # speed factor scales as 1 / rate (and the CPU a realtime run needs, as the rate).
     by_rate = {}

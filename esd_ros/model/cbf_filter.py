@@ -96,10 +96,6 @@ MAX_INPUT_MAGNITUDE = 1e12
 
 # OSQP stopped before meeting its tolerances, without detecting infeasibility. Its iterate still
 # names the active set in the degenerate corners where ADMM converges slowly.
-# ndarray.min() without its Python-level wrapper (~0.4 us of the ~1 us it costs on 4 elements);
-# the same reduction, NaN-propagating.
-_minimum = np.minimum.reduce
-
 _UNCONVERGED_STATUSES = frozenset(
     (
         osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
@@ -169,6 +165,38 @@ class FilterResult:
     constraint_slack: np.ndarray
     solve_time_s: float
     solver: SolverKind | None = None
+
+
+_new_object = object.__new__
+
+
+def _make_result(
+    safe_velocity: np.ndarray,
+    status: FilterStatus,
+    constraint_slack: np.ndarray,
+    solve_time_s: float,
+    solver: SolverKind | None,
+) -> FilterResult:
+    """
+    Build a :class:`FilterResult` without the frozen dataclass ``__init__``.
+
+    That ``__init__`` sets every field through ``object.__setattr__`` (~0.4 us, at 1 kHz);
+    filling the instance dict directly gives the same object (FilterResult has no
+    ``__post_init__``; a test checks the result equals the constructor's).
+
+    :param safe_velocity: see :class:`FilterResult`, field by field.
+    :param status: what the filter did.
+    :param constraint_slack: the slacks.
+    :param solve_time_s: solver wall time (s).
+    :param solver: the answering solver, or ``None``.
+    :return: the result.
+    """
+    result = _new_object(FilterResult)
+    result.__dict__.update(
+        safe_velocity=safe_velocity, status=status, constraint_slack=constraint_slack,
+        solve_time_s=solve_time_s, solver=solver,
+    )
+    return result
 
 
 class CbfSafetyFilter:
@@ -321,38 +349,49 @@ class CbfSafetyFilter:
                 constraint_slack=self._nan_slack.copy(),
                 solve_time_s=0.0,
             )
-        desired, values, gradients, mask, rows, largest_gradient = inputs
-        # Row i requires grad_i . v >= bound_i.
-        bound = self._bounds(values, gradients) if self._robust else -self._alpha * values
-        # Inactive rows get +inf slack, so a single min() decides (ndarray methods: np.all and
-        # friends cost microseconds of wrapper overhead at 1 kHz).
-        slack = gradients @ desired
-        slack -= bound
-        if rows is not None:
-            slack[~mask] = np.inf
-        if self._m == 0 or _minimum(slack) >= 0.0:
-            # (safe_velocity, status, constraint_slack, solve_time_s): positional is ~0.3 us
-            # cheaper than keywords for a frozen dataclass.
-            return FilterResult(desired, FilterStatus.NOMINAL, slack, 0.0)
+        desired, values, gradients, mask, rows, largest_gradient, arrays = inputs
+        # Row i requires grad_i . v >= bound_i. Python floats from here on: a handful of rows at
+        # 1 kHz, where every numpy call costs ~0.5 us; numpy's elementwise -alpha h is the same
+        # float operation.
+        if self._robust:
+            bound = self._bounds(*arrays).tolist()
+        else:
+            negative_alpha = -self._alpha
+            bound = [negative_alpha * value for value in values]
+        # Inactive rows get +inf slack; NaN (from absurd parameters) fails >= 0 and gets solved.
+        d0, d1, d2 = desired
+        slack = []
+        nominal = True
+        for k, (g0, g1, g2) in enumerate(gradients):
+            if mask[k]:
+                row_slack = g0 * d0 + g1 * d1 + g2 * d2 - bound[k]
+                if not row_slack >= 0.0:
+                    nominal = False
+                slack.append(row_slack)
+            else:
+                slack.append(math.inf)
+        if nominal:
+            return _make_result(np.array(desired), FilterStatus.NOMINAL, np.array(slack), 0.0,
+                                None)
 
         start = time.perf_counter()
         self._answered_by = None
         velocity = self._solve(desired, bound, gradients, mask, rows, largest_gradient)
-        slack = None if velocity is None else self._checked_slack(velocity, gradients, bound, rows,
-                                                                  mask)
-        if slack is None and self._answered_by is SolverKind.EXACT:
+        checked = None if velocity is None else self._checked_slack(velocity, gradients, bound,
+                                                                    mask)
+        if checked is None and self._answered_by is SolverKind.EXACT:
             # A certified exact answer failed the independent check (not seen in testing): the
             # general path gets the problem.
             self._answered_by = SolverKind.OSQP
             velocity = self._solve_osqp(desired, bound, gradients, mask)
-            slack = None if velocity is None else self._checked_slack(velocity, gradients, bound,
-                                                                      rows, mask)
+            checked = None if velocity is None else self._checked_slack(velocity, gradients,
+                                                                        bound, mask)
         solve_time = time.perf_counter() - start
         if velocity is None:
             return self._hold(FilterStatus.HOLD_INFEASIBLE, bound, mask, solve_time)
-        if slack is None:
+        if checked is None:
             return self._hold(FilterStatus.HOLD_CHECK_FAILED, bound, mask, solve_time)
-        return FilterResult(velocity, FilterStatus.ACTIVE, slack, solve_time, self._answered_by)
+        return _make_result(velocity, FilterStatus.ACTIVE, checked, solve_time, self._answered_by)
 
     def _bounds(self, values: np.ndarray, gradients: np.ndarray) -> np.ndarray:
         """
@@ -375,33 +414,34 @@ class CbfSafetyFilter:
     def _checked_slack(
         self,
         velocity: np.ndarray,
-        gradients: np.ndarray,
-        bound: np.ndarray,
-        rows: list[int] | None,
-        mask: np.ndarray,
+        gradients: list[list[float]],
+        bound: list[float],
+        mask: list[bool],
     ) -> np.ndarray | None:
         """
         Check a solver's answer independently of the solver.
 
         :param velocity: The answer (3,), m/s.
-        :param gradients: Constraint gradients (m, 3).
-        :param bound: Lower bounds (m,), m/s.
-        :param rows: ``None`` when every row is active, else the active rows.
-        :param mask: Active rows (m,).
+        :param gradients: Constraint gradients, m rows of 3 floats.
+        :param bound: Lower bounds (m floats), m/s.
+        :param mask: Active rows (m flags).
         :return: The slack ``grad_i . v - bound_i`` (``+inf`` for inactive rows) if the velocity
             is finite and satisfies every active row to the check tolerance, else ``None``.
         """
         v0, v1, v2 = velocity.tolist()
         if not (math.isfinite(v0) and math.isfinite(v1) and math.isfinite(v2)):
             return None
-        slack = gradients @ velocity
-        slack -= bound
-        if rows is not None:
-            slack[~mask] = np.inf
-        # NaN fails the comparison, and min() propagates it.
-        if not _minimum(slack) >= -self._check_tolerance:
-            return None
-        return slack
+        floor = -self._check_tolerance
+        slack = []
+        for k, (g0, g1, g2) in enumerate(gradients):
+            if mask[k]:
+                row_slack = g0 * v0 + g1 * v1 + g2 * v2 - bound[k]
+                if not row_slack >= floor:  # NaN fails too
+                    return None
+                slack.append(row_slack)
+            else:
+                slack.append(math.inf)
+        return np.array(slack)
 
     def _setup_solver(self, m: int) -> osqp.OSQP:
         """
@@ -441,10 +481,10 @@ class CbfSafetyFilter:
 
     def _solve(
         self,
-        desired: np.ndarray,
-        bound: np.ndarray,
-        gradients: np.ndarray,
-        mask: np.ndarray,
+        desired: list[float],
+        bound: list[float],
+        gradients: list[list[float]],
+        mask: list[bool],
         rows: list[int] | None,
         largest_gradient: float,
     ) -> np.ndarray | None:
@@ -453,18 +493,17 @@ class CbfSafetyFilter:
 
         Sets :attr:`_answered_by` to the solver whose answer is returned.
 
-        :param desired: Desired velocity (3,), m/s.
-        :param bound: Lower bound of ``grad_i . v`` (m,), m/s.
-        :param gradients: Constraint gradients (m, 3).
-        :param mask: Active rows (m,).
+        :param desired: Desired velocity (3 floats), m/s.
+        :param bound: Lower bound of ``grad_i . v`` (m floats), m/s.
+        :param gradients: Constraint gradients, m rows of 3 floats.
+        :param mask: Active rows (m flags).
         :param rows: ``None`` when every row is active, else the indices of the active rows.
         :param largest_gradient: An upper bound of ``max |grad_ij|`` over all rows.
         :return: The velocity (3,), m/s, not yet checked, or ``None`` (infeasible or failed).
         """
         if self._solver_kind is SolverKind.EXACT:
             solution = solve_validated(
-                desired.tolist(), bound.tolist(), gradients.tolist(), rows, self._scale,
-                largest_gradient,
+                desired, bound, gradients, rows, self._scale, largest_gradient
             )
             if solution.status is QpStatus.SOLVED:
                 self._answered_by = SolverKind.EXACT
@@ -473,21 +512,30 @@ class CbfSafetyFilter:
         return self._solve_osqp(desired, bound, gradients, mask)
 
     def _solve_osqp(
-        self, desired: np.ndarray, bound: np.ndarray, gradients: np.ndarray, mask: np.ndarray
+        self,
+        desired_floats: list[float],
+        bound_floats: list[float],
+        gradient_rows: list[list[float]],
+        flags: list[bool],
     ) -> np.ndarray | None:
         """
         Solve the QP with OSQP and refine the answer.
 
-        :param desired: Desired velocity (3,), m/s.
-        :param bound: Lower bound of ``grad_i . v`` (m,), m/s.
-        :param gradients: Constraint gradients (m, 3).
-        :param mask: Active rows (m,).
+        :param desired_floats: Desired velocity (3 floats), m/s.
+        :param bound_floats: Lower bound of ``grad_i . v`` (m floats), m/s.
+        :param gradient_rows: Constraint gradients, m rows of 3 floats.
+        :param flags: Active rows (m flags).
         :return: The velocity (3,), m/s, not yet checked: the refined solution if it is a KKT
             point, else OSQP's answer if OSQP converged; ``None`` if the QP is infeasible or
             neither is available.
         """
         solver = self._solver
         assert solver is not None  # there is at least one active row when this is called
+        # The general path works on arrays (its cost is the ADMM solve, not these conversions).
+        desired = np.array(desired_floats, dtype=np.float64)
+        bound = np.array(bound_floats, dtype=np.float64)
+        gradients = np.array(gradient_rows, dtype=np.float64).reshape(self._m, SPACE_DIM)
+        mask = np.array(flags, dtype=np.bool_)
         scale = self._scale
         np.divide(desired, -scale, out=self._q)
         np.divide(bound, scale, out=self._lower)
@@ -621,28 +669,32 @@ class CbfSafetyFilter:
         return velocity
 
     def _hold(
-        self, status: FilterStatus, bound: np.ndarray, mask: np.ndarray, solve_time: float
+        self, status: FilterStatus, bound: list[float], mask: list[bool], solve_time: float
     ) -> FilterResult:
         """
         Zero-velocity result.
 
         :param status: Why the filter holds.
-        :param bound: Lower bounds (m,), m/s; the slack of zero velocity is ``-bound``.
-        :param mask: Active rows (m,).
+        :param bound: Lower bounds (m floats), m/s; the slack of zero velocity is ``-bound``.
+        :param mask: Active rows (m flags).
         :param solve_time: Time spent in the solver, s.
         :return: The hold result.
         """
         return FilterResult(
             safe_velocity=self._zero_velocity.copy(),
             status=status,
-            constraint_slack=np.where(mask, -bound, np.inf),
+            constraint_slack=np.array(
+                [-level if flag else math.inf for level, flag in zip(bound, mask, strict=True)],
+                dtype=np.float64,
+            ),
             solve_time_s=solve_time,
             solver=self._answered_by,
         )
 
     def _validated(
         self, desired_velocity: Any, barrier_values: Any, barrier_gradients: Any, active: Any
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[int] | None, float] | None:
+    ) -> tuple[list[float], list[float], list[list[float]], list[bool], list[int] | None, float,
+               tuple[np.ndarray, np.ndarray]] | None:
         """
         Convert and check the inputs of :meth:`filter`.
 
@@ -650,16 +702,16 @@ class CbfSafetyFilter:
         :param barrier_values: Barrier values, expected (m,) finite.
         :param barrier_gradients: Barrier gradients, expected (m, 3) finite.
         :param active: Active mask, expected (m,) of dtype bool.
-        :return: Float64 copies (and the mask), ``None`` if every row is active or else the list
-            of active rows, and an upper bound of every ``|gradient component|``, if everything
-            is valid (finite and at most :data:`MAX_INPUT_MAGNITUDE` in magnitude), else
-            ``None``.
+        :return: If everything is valid (finite and at most :data:`MAX_INPUT_MAGNITUDE` in
+            magnitude): the desired velocity, values, gradient rows and mask as Python floats
+            and bools (the filter computes on those), ``None`` if every row is active or else the
+            list of active rows, an upper bound of every ``|gradient component|``, and the
+            (values, gradients) float64 arrays; else ``None``.
         """
         m = self._m
         try:
-            # A copy: the caller may reuse its buffer, and NOMINAL returns `desired` itself. The
-            # others are only read (every result array is computed anew).
-            desired = np.array(desired_velocity, dtype=np.float64)
+            # Only read: every result array is computed anew.
+            desired = np.asarray(desired_velocity, dtype=np.float64)
             values = np.asarray(barrier_values, dtype=np.float64)
             gradients = np.asarray(barrier_gradients, dtype=np.float64)
             mask = np.asarray(active)
@@ -680,7 +732,9 @@ class CbfSafetyFilter:
         # inputs get there). There max/min may skip a NaN, depending on its position, but the
         # sum of numbers within the limit is NaN exactly when one of them is.
         components = gradients.ravel().tolist()
-        head = desired.tolist() + values.tolist()
+        desired_floats = desired.tolist()
+        value_floats = values.tolist()
+        head = desired_floats + value_floats
         largest_gradient = math.hypot(*components)  # >= every |gradient component|
         limit = MAX_INPUT_MAGNITUDE
         if not (largest_gradient <= 0.5 * limit and math.hypot(*head) <= 0.5 * limit):
@@ -690,14 +744,11 @@ class CbfSafetyFilter:
                 return None
             largest_gradient = max(map(abs, components), default=0.0)
         rows = None
-        if m > 0:
-            flags = mask.tolist()
-            if not all(flags):
-                rows = [index for index, flag in enumerate(flags) if flag]
-        else:
-            mask = mask.astype(np.bool_)  # [] is float64
-        return desired, values, gradients, mask, rows, largest_gradient
-
+        flags = mask.tolist() if m > 0 else []  # [] is float64
+        if not all(flags):
+            rows = [index for index, flag in enumerate(flags) if flag]
+        return (desired_floats, value_floats, gradients.tolist(), flags, rows, largest_gradient,
+                (values, gradients))
 
 def _is_real(value: Any) -> bool:
     """

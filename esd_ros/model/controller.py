@@ -12,7 +12,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from esd_ros.model.robot import EndoscopeRobot
+from esd_ros.model.robot import EndoscopeRobot, _as_float3
 
 JOINT_COUNT = 3
 # det J = r lend cos(theta2) cos(theta3) (m^2): ~4.6e-4 in the cutting workspace, ~1e-5 at the
@@ -36,7 +36,7 @@ class VelocityController:
         :param kd: per-joint damping gains [N s/m, N m s/rad, N m s/rad], each >= 0 and finite.
         """
         self._robot = robot
-        self._kd = self._validated_gains(kd)
+        self.kd = kd
 
     @staticmethod
     def _validated_gains(kd: Sequence[float]) -> np.ndarray:
@@ -53,6 +53,7 @@ class VelocityController:
     @kd.setter
     def kd(self, kd: Sequence[float]) -> None:
         self._kd = self._validated_gains(kd)
+        self._negative_kd = tuple((-self._kd).tolist())
 
     def tip_velocity(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
         """
@@ -73,32 +74,26 @@ class VelocityController:
         :param safe_velocity: xs', the safety filter's output (m/s).
         :return: efforts [N, N m, N m].
         """
-        jacobian = self._robot.jacobian(q)
-        velocity_error = jacobian @ np.asarray(qd, dtype=float) - safe_velocity
-        joint_error = _pseudo_inverse_times(jacobian, velocity_error)
-        return -self._kd * joint_error
+        _, t2, t3 = _as_float3(q, 'q')
+        v0, v1, v2 = _as_float3(qd, 'qd')
+        s0, s1, s2 = _as_float3(safe_velocity, 'safe_velocity')
+        rows = self._robot._jacobian_rows(t2, t3)
+        (a, b, c), (d, e, f), (g, h, i) = rows
+        # J q' - xs' on floats, each row's sum left to right.
+        x = a * v0 + b * v1 + c * v2 - s0
+        y = d * v0 + e * v1 + f * v2 - s1
+        z = g * v0 + h * v1 + i * v2 - s2
+        minor_a, minor_b, minor_c = e * i - f * h, d * i - f * g, d * h - e * g
+        determinant = a * minor_a - b * minor_b + c * minor_c
+        if abs(determinant) <= SINGULAR_DETERMINANT:
+            joint_error = (np.linalg.pinv(np.array(rows)) @ np.array((x, y, z))).tolist()
+        else:
+            # J^-1 v by Cramer's rule (the SVD behind np.linalg.pinv costs ~30 us).
+            joint_error = (
+                (minor_a * x - (b * i - c * h) * y + (b * f - c * e) * z) / determinant,
+                (-minor_b * x + (a * i - c * g) * y - (a * f - c * d) * z) / determinant,
+                (minor_c * x - (a * h - b * g) * y + (a * e - b * d) * z) / determinant,
+            )
+        k0, k1, k2 = self._negative_kd
+        return np.array((k0 * joint_error[0], k1 * joint_error[1], k2 * joint_error[2]))
 
-
-def _pseudo_inverse_times(jacobian: np.ndarray, vector: np.ndarray) -> np.ndarray:
-    """
-    Compute ``J^+ v`` for the square 3x3 Jacobian.
-
-    Where J is well conditioned J^+ = J^-1, applied here by Cramer's rule in plain floats (the
-    SVD behind np.linalg.pinv costs ~30 us on this 1 kHz path); near a singularity the
-    pseudo-inverse itself.
-
-    :param jacobian: J(q), (3, 3).
-    :param vector: v, (3,).
-    :return: J^+ v.
-    """
-    (a, b, c), (d, e, f), (g, h, i) = jacobian.tolist()
-    minor_a, minor_b, minor_c = e * i - f * h, d * i - f * g, d * h - e * g
-    determinant = a * minor_a - b * minor_b + c * minor_c
-    if abs(determinant) <= SINGULAR_DETERMINANT:
-        return np.linalg.pinv(jacobian) @ vector
-    x, y, z = vector.tolist()
-    return np.array((
-        (minor_a * x - (b * i - c * h) * y + (b * f - c * e) * z) / determinant,
-        (-minor_b * x + (a * i - c * g) * y - (a * f - c * d) * z) / determinant,
-        (minor_c * x - (a * h - b * g) * y + (a * e - b * d) * z) / determinant,
-    ))

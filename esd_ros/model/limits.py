@@ -20,11 +20,42 @@ Pure numpy: no ROS.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
-from esd_ros.model.robot import ArrayLike3, EndoscopeRobot, JointLimits, RobotParameters
+from esd_ros.model.robot import (
+    ArrayLike3,
+    EndoscopeRobot,
+    JointLimits,
+    RobotParameters,
+    _as_float3,
+)
 
 JOINT_COUNT = 3
+
+
+def _saturate(values: Sequence[float], bounds: Sequence[float]) -> tuple[list[float], bool]:
+    """
+    Saturate efforts, ``|u_i| <= bound_i``, on floats.
+
+    :param values: efforts (3 floats).
+    :param bounds: the effort limits.
+    :return: the saturated efforts and whether any component was changed.
+    """
+    u0, u1, u2 = values
+    b0, b1, b2 = bounds
+    if -b0 <= u0 <= b0 and -b1 <= u1 <= b1 and -b2 <= u2 <= b2:
+        return [u0, u1, u2], False  # the common case, decided in one expression
+    saturated = []
+    engaged = False
+    for value, bound in zip(values, bounds, strict=True):
+        if value > bound:
+            value, engaged = bound, True
+        elif value < -bound:
+            value, engaged = -bound, True
+        saturated.append(value)
+    return saturated, engaged
 
 
 def saturate_effort(
@@ -36,15 +67,47 @@ def saturate_effort(
     :param effort: joint efforts [N, N m, N m], finite.
     :param limits: the joint limits.
     :return: the saturated efforts and whether any component was changed.
+    :raises ValueError: if the effort does not hold 3 numbers.
     """
-    values = [float(u) for u in effort]
-    engaged = False
-    for i, bound in enumerate(limits.effort):
-        if values[i] > bound:
-            values[i], engaged = bound, True
-        elif values[i] < -bound:
-            values[i], engaged = -bound, True
+    values, engaged = _saturate(_as_float3(effort, 'effort'), limits.effort)
     return np.array(values), engaged
+
+
+def _guard(q: Sequence[float], qd: Sequence[float], efforts: Sequence[float],
+           limits: JointLimits) -> tuple[list[float], bool]:
+    """
+    Apply :func:`guard_effort` on floats.
+
+    :param q: joint positions (3 floats).
+    :param qd: joint velocities (3 floats).
+    :param efforts: the control law's efforts (3 floats).
+    :param limits: the joint limits.
+    :return: the efforts to send and whether a limit changed any component.
+    """
+    (q0, q1, q2), (v0, v1, v2), (u0, u1, u2) = q, qd, efforts
+    (l0, l1, l2), (h0, h1, h2) = limits.lower, limits.upper
+    (s0, s1, s2), (b0, b1, b2) = limits.velocity, limits.effort
+    # The common case in one expression: strictly inside the position and velocity limits and
+    # within the effort limit, where the loop below changes nothing (NaN fails and goes there).
+    if (l0 < q0 < h0 and l1 < q1 < h1 and l2 < q2 < h2
+            and abs(v0) < s0 and abs(v1) < s1 and abs(v2) < s2
+            and -b0 <= u0 <= b0 and -b1 <= u1 <= b1 and -b2 <= u2 <= b2):
+        return [u0, u1, u2], False
+    guarded = []
+    engaged = False
+    for position, velocity, value, lower, upper, speed, bound in zip(
+        q, qd, efforts, limits.lower, limits.upper, limits.velocity, limits.effort, strict=True
+    ):
+        outward = (position >= upper and value > 0.0) or (position <= lower and value < 0.0)
+        overspeed = abs(velocity) >= speed and value * velocity > 0.0
+        if outward or overspeed:
+            value, engaged = 0.0, True
+        elif value > bound:  # a zeroed effort is within its limit
+            value, engaged = bound, True
+        elif value < -bound:
+            value, engaged = -bound, True
+        guarded.append(value)
+    return guarded, engaged
 
 
 def guard_effort(
@@ -64,19 +127,56 @@ def guard_effort(
     :param effort: the control law's efforts [N, N m, N m], finite.
     :param limits: the joint limits.
     :return: the efforts to send and whether a limit changed any component.
+    :raises ValueError: if an argument does not hold 3 numbers.
     """
-    values = [float(u) for u in effort]
+    values, engaged = _guard(_as_float3(q, 'q'), _as_float3(qd, 'qd'),
+                             _as_float3(effort, 'effort'), limits)
+    return np.array(values), engaged
+
+
+def _enforce(
+    q_before: Sequence[float],
+    q: Sequence[float],
+    qd: Sequence[float],
+    dt: float,
+    limits: JointLimits,
+) -> tuple[list[float], list[float], bool]:
+    """
+    Apply :func:`enforce_state` on floats.
+
+    :param q_before: joint positions at the start of the step (3 floats).
+    :param q: joint positions after the step (3 floats).
+    :param qd: joint velocities after the step (3 floats).
+    :param dt: the step length (s).
+    :param limits: the joint limits.
+    :return: the limited (positions, velocities) and whether any limit acted.
+    """
+    (q0, q1, q2), (v0, v1, v2) = q, qd
+    (l0, l1, l2), (h0, h1, h2) = limits.lower, limits.upper
+    s0, s1, s2 = limits.velocity
+    # The common case in one expression (see _guard).
+    if (abs(v0) <= s0 and abs(v1) <= s1 and abs(v2) <= s2
+            and l0 <= q0 <= h0 and l1 <= q1 <= h1 and l2 <= q2 <= h2):
+        return [q0, q1, q2], [v0, v1, v2], False
+    positions = []
+    velocities = []
     engaged = False
-    for i in range(JOINT_COUNT):
-        position, velocity, u = float(q[i]), float(qd[i]), values[i]
-        outward = (position >= limits.upper[i] and u > 0.0) or (
-            position <= limits.lower[i] and u < 0.0
-        )
-        overspeed = abs(velocity) >= limits.velocity[i] and u * velocity > 0.0
-        if outward or overspeed:
-            values[i], engaged = 0.0, True
-    saturated, clipped = saturate_effort(values, limits)
-    return saturated, engaged or clipped
+    for before, position, velocity, lower, upper, speed in zip(
+        q_before, q, qd, limits.lower, limits.upper, limits.velocity, strict=True
+    ):
+        if abs(velocity) > speed:
+            velocity = speed if velocity > 0.0 else -speed
+            position = before + dt * velocity
+            engaged = True
+        if position > upper:
+            position, engaged = upper, True
+            velocity = min(velocity, 0.0)
+        elif position < lower:
+            position, engaged = lower, True
+            velocity = max(velocity, 0.0)
+        positions.append(position)
+        velocities.append(velocity)
+    return positions, velocities, engaged
 
 
 def enforce_state(
@@ -99,22 +199,11 @@ def enforce_state(
     :param dt: the step length (s).
     :param limits: the joint limits.
     :return: the limited (positions, velocities) and whether any limit acted.
+    :raises ValueError: if an argument does not hold 3 numbers.
     """
-    positions = [float(v) for v in q]
-    velocities = [float(v) for v in qd]
-    engaged = False
-    for i in range(JOINT_COUNT):
-        bound = limits.velocity[i]
-        if abs(velocities[i]) > bound:
-            velocities[i] = bound if velocities[i] > 0.0 else -bound
-            positions[i] = float(q_before[i]) + dt * velocities[i]
-            engaged = True
-        if positions[i] > limits.upper[i]:
-            positions[i], engaged = limits.upper[i], True
-            velocities[i] = min(velocities[i], 0.0)
-        elif positions[i] < limits.lower[i]:
-            positions[i], engaged = limits.lower[i], True
-            velocities[i] = max(velocities[i], 0.0)
+    positions, velocities, engaged = _enforce(
+        _as_float3(q_before, 'q_before'), _as_float3(q, 'q'), _as_float3(qd, 'qd'), dt, limits
+    )
     return np.array(positions), np.array(velocities), engaged
 
 
@@ -136,6 +225,33 @@ class JointLimitedRobot(EndoscopeRobot):
         """:return: the enforced joint limits."""
         return self._limits
 
+    def _step_floats(
+        self,
+        q: Sequence[float],
+        qd: Sequence[float],
+        tau: Sequence[float],
+        dt: float,
+    ) -> tuple[Sequence[float], Sequence[float]]:
+        """
+        Advance one step with the actuator's effort saturation, velocity limit and hard stops.
+
+        :meth:`step` (the public, validating entry) and the plant's fast path both integrate
+        through this.
+
+        :param q: joint positions ``(d1, theta2, theta3)``, floats.
+        :param qd: joint velocities, floats.
+        :param tau: joint force / torques held over the step (saturated here), floats.
+        :param dt: step length in s, finite and > 0.
+        :return: ``(q+, qd+)`` within the limits, as floats.
+        """
+        limits = self._limits
+        effort, saturated = _saturate(tau, limits.effort)
+        q_next, qd_next = EndoscopeRobot._step_floats(self, q, qd, effort, dt)
+        positions, velocities, stopped = _enforce(q, q_next, qd_next, dt, limits)
+        if saturated or stopped:
+            self.limit_events += 1
+        return positions, velocities
+
     def step(self, q: ArrayLike3, qd: ArrayLike3, tau: ArrayLike3, dt: float,
              ) -> tuple[np.ndarray, np.ndarray]:
         """
@@ -147,10 +263,4 @@ class JointLimitedRobot(EndoscopeRobot):
         :param dt: step length in s (> 0).
         :return: ``(q+, qd+)`` within the limits.
         """
-        effort, saturated = saturate_effort(tau, self._limits)
-        q_next, qd_next = super().step(q, qd, effort, dt)
-        q_next, qd_next, stopped = enforce_state(q, q_next, qd_next, dt, self._limits)
-        if saturated or stopped:
-            self.limit_events += 1
-        return q_next, qd_next
-
+        return super().step(q, qd, tau, dt)  # validates, then integrates via _step_floats

@@ -23,6 +23,8 @@ PATH_TAIL_S = 2.0  # s, default run length beyond the end of the path
 _GEOMETRY_EPSILON = 1e-12
 # +x projected on the circle plane shorter than this means the normal is along x: use +y.
 _BASIS_EPSILON = 1e-9
+_ZERO_VELOCITY = (0.0, 0.0, 0.0)
+_FLOAT64 = np.dtype(np.float64)
 
 
 @dataclass(frozen=True)
@@ -164,19 +166,22 @@ class ReferencePath:
         self._waypoints = points.copy()
         self._waypoints.setflags(write=False)
         lengths = np.linalg.norm(np.diff(points, axis=0), axis=1)
-        self._segments: list[tuple[np.ndarray, np.ndarray, float]] = []  # start, unit, t_start
+        # Per segment: start point, velocity (unit * speed) and start time, as Python floats:
+        # sampling is then a few float operations (the same ones numpy did elementwise).
+        self._segments: list[tuple[Vector3, Vector3, float]] = []
         self._segment_starts: list[float] = []
         elapsed = 0.0
         for index, length in enumerate(lengths):
             if length <= _GEOMETRY_EPSILON:
                 continue
             unit = (points[index + 1] - points[index]) / length
-            self._segments.append((points[index], unit, elapsed))
+            start = tuple(points[index].tolist())
+            velocity = tuple((unit * self._speed).tolist())
+            self._segments.append((start, velocity, elapsed))  # type: ignore[arg-type]
             self._segment_starts.append(elapsed)
             elapsed += float(length) / self._speed
         self._total_time = elapsed
-        self._end = points[-1].copy()
-        self._zero = np.zeros(3)
+        self._end: Vector3 = tuple(points[-1].tolist())  # type: ignore[assignment]
 
     @property
     def waypoints(self) -> np.ndarray:
@@ -210,14 +215,25 @@ class ReferencePath:
         :param time: time since the start of the run (s); before 0 the path start is held.
         :return: (p_ref (m), p_ref' (m/s)); after the end the last point with zero velocity.
         """
+        position, velocity = self._sample(time)
+        return np.array(position), np.array(velocity)
+
+    def _sample(self, time: float) -> tuple[Vector3, Vector3]:
+        """
+        Sample the reference on floats (see :meth:`sample`).
+
+        :param time: time since the start of the run (s).
+        :return: (p_ref (m), p_ref' (m/s)) as float tuples.
+        """
         if not self._segments or time >= self._total_time:
-            return self._end.copy(), self._zero.copy()
+            return self._end, _ZERO_VELOCITY
         if time < 0.0:
-            return self._segments[0][0].copy(), self._zero.copy()
+            return self._segments[0][0], _ZERO_VELOCITY
         index = bisect_right(self._segment_starts, time) - 1
-        start, unit, t_start = self._segments[index]
-        velocity = unit * self._speed
-        return start + velocity * (time - t_start), velocity
+        (x, y, z), velocity, t_start = self._segments[index]
+        elapsed = time - t_start
+        vx, vy, vz = velocity
+        return (x + vx * elapsed, y + vy * elapsed, z + vz * elapsed), velocity
 
 
 def reference_waypoints(scenario: Scenario) -> np.ndarray:
@@ -336,6 +352,14 @@ class CutPlanner:
         :param position: current tip position x (m).
         :return: (p_ref (m), p_ref' (m/s), xd' (m/s)).
         """
-        reference, reference_velocity = self._path.sample(time)
-        desired = reference_velocity + self._kp * (reference - position)
-        return reference, reference_velocity, desired
+        reference, reference_velocity = self._path._sample(time)
+        if type(position) is np.ndarray and position.dtype is _FLOAT64 and position.shape == (3,):
+            # The same elementwise operations as below, on floats.
+            kp = self._kp
+            (rx, ry, rz), (vx, vy, vz) = reference, reference_velocity
+            x, y, z = position.tolist()
+            desired = np.array((vx + kp * (rx - x), vy + kp * (ry - y), vz + kp * (rz - z)))
+            return np.array(reference), np.array(reference_velocity), desired
+        reference_array, velocity_array = np.array(reference), np.array(reference_velocity)
+        desired = velocity_array + self._kp * (reference_array - position)
+        return reference_array, velocity_array, desired

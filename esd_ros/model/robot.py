@@ -58,6 +58,7 @@ DEFAULT_BENDING_EFFORT = 0.1          # N m
 # Inverse kinematics accepts points whose solution violates a limit by at most this much
 # (rounding of FK/IK round trips at the limit); such solutions are clipped onto the limit.
 IK_LIMIT_TOLERANCE = 1e-12
+_FLOAT64 = np.dtype(np.float64)
 
 
 def _as_float3(value: ArrayLike3, name: str) -> tuple[float, float, float]:
@@ -70,6 +71,9 @@ def _as_float3(value: ArrayLike3, name: str) -> tuple[float, float, float]:
     :raises ValueError: If ``value`` does not hold exactly three scalars.
     """
     try:
+        if type(value) is np.ndarray and value.dtype is _FLOAT64 and value.ndim == 1:
+            a, b, c = value.tolist()  # already Python floats: the common, 1 kHz case
+            return a, b, c
         a, b, c = value.tolist() if isinstance(value, np.ndarray) else value
         return float(a), float(b), float(c)
     except (TypeError, ValueError) as exc:
@@ -377,6 +381,7 @@ class EndoscopeRobot:
         self._l2 = p.l2
         self._lend = p.lend
         self._m_total = m1 + m2 + m3
+        self._sqrt_m_total = math.sqrt(self._m_total)  # M00 does not depend on q
         self._m23 = m2 + m3
         self._m3a = m3 * a
         self._m3c = m3 * c
@@ -434,13 +439,56 @@ class EndoscopeRobot:
         :return: Jacobian of shape ``(3, 3)``, rows x, y, z, columns the joints.
         """
         _, t2, t3 = _as_float3(q, 'q')
+        return np.array(self._jacobian_rows(t2, t3))
+
+    def _jacobian_rows(self, t2: float, t3: float) -> tuple[
+            tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]:
+        """
+        Evaluate the Jacobian on floats (the 1 kHz path of the controller).
+
+        :param t2: ``theta2``.
+        :param t3: ``theta3``.
+        :return: The rows x, y, z of :meth:`jacobian`, as float tuples.
+        """
         s2, c2 = math.sin(t2), math.cos(t2)
         s3, c3 = math.sin(t3), math.cos(t3)
         r = self._l2 + self._lend * c3
         lend_s3 = self._lend * s3
-        return np.array(((0.0, 0.0, self._lend * c3),
-                         (0.0, -r * c2, lend_s3 * s2),
-                         (1.0, -r * s2, -lend_s3 * c2)))
+        return ((0.0, 0.0, self._lend * c3),
+                (0.0, -r * c2, lend_s3 * s2),
+                (1.0, -r * s2, -lend_s3 * c2))
+
+    def _tip_motion(self, d1: float, t2: float, t3: float, v0: float, v1: float, v2: float,
+                    ) -> tuple[tuple[float, float, float], tuple[float, float, float, float],
+                               tuple[float, float, float]]:
+        """
+        Evaluate tip position, orientation and linear velocity at once, on floats.
+
+        The position and quaternion are the same floats as :meth:`forward_kinematics` and
+        :meth:`tip_quaternion` (the same operations); the velocity is ``J(q) q'`` with each row's
+        sum taken left to right, skipping the Jacobian's constant zero and one entries.
+
+        :param d1: ``d1``.
+        :param t2: ``theta2``.
+        :param t3: ``theta3``.
+        :param v0: ``d1'``.
+        :param v1: ``theta2'``.
+        :param v2: ``theta3'``.
+        :return: ``(position, quaternion (x, y, z, w), velocity)``.
+        """
+        lend = self._lend
+        s2, c2 = math.sin(t2), math.cos(t2)
+        s3, c3 = math.sin(t3), math.cos(t3)
+        r = self._l2 + lend * c3
+        lend_s3 = lend * s3
+        hs2, hc2 = math.sin(t2 / 2.0), math.cos(t2 / 2.0)
+        hs3, hc3 = math.sin(t3 / 2.0), math.cos(t3 / 2.0)
+        return (
+            (lend * s3, -r * s2, d1 + self._l1 + r * c2),
+            (hs2 * hc3, hc2 * hs3, hs2 * hs3, hc2 * hc3),
+            (lend * c3 * v2, -r * c2 * v1 + lend_s3 * s2 * v2,
+             v0 + -r * s2 * v1 + -lend_s3 * c2 * v2),
+        )
 
     def inverse_kinematics(self, position: ArrayLike3) -> np.ndarray:
         """
@@ -652,7 +700,7 @@ class EndoscopeRobot:
         b0 = tau[0] - (p_term * v1 * v1 + 2.0 * q_term * v1 * v2 + s_term * v2 * v2) - g0
         b1 = tau[1] - (u_term * v1 + w_term * v2) * v2 - g1
         b2 = tau[2] + 0.5 * u_term * v1 * v1 - g2
-        l00 = math.sqrt(self._m_total)
+        l00 = self._sqrt_m_total
         l10 = m01 / l00
         l20 = m02 / l00
         l11 = math.sqrt(m11 - l10 * l10)
@@ -698,12 +746,36 @@ class EndoscopeRobot:
         :param dt: Step length in s (> 0).
         :return: ``(q+, qd+)``, each of shape ``(3,)``.
         """
-        d1, t2, t3 = _as_float3(q, 'q')
-        v0, v1, v2 = _as_float3(qd, 'qd')
+        q_floats = _as_float3(q, 'q')
+        qd_floats = _as_float3(qd, 'qd')
         if not (dt > 0.0 and math.isfinite(dt)):
             raise ValueError(f'dt must be finite and > 0 s, got {dt!r}')
-        a0, a1, a2 = self._accelerations(t2, t3, v0, v1, v2, _as_float3(tau, 'tau'))
+        q_next, qd_next = self._step_floats(q_floats, qd_floats, _as_float3(tau, 'tau'), dt)
+        return np.array(q_next), np.array(qd_next)
+
+    def _step_floats(
+        self,
+        q: Sequence[float],
+        qd: Sequence[float],
+        tau: Sequence[float],
+        dt: float,
+    ) -> tuple[Sequence[float], Sequence[float]]:
+        """
+        Do :meth:`step` on floats already validated (the plant's 1 kHz path).
+
+        Subclasses that change the integration (:class:`esd_ros.model.limits.JointLimitedRobot`)
+        override this, so :meth:`step` and the plant's fast path stay the same model.
+
+        :param q: ``(d1, theta2, theta3)``.
+        :param qd: Joint velocities.
+        :param tau: Joint force / torques held over the step.
+        :param dt: Step length in s, finite and > 0.
+        :return: ``(q+, qd+)`` as float tuples.
+        """
+        d1, t2, t3 = q
+        v0, v1, v2 = qd
+        a0, a1, a2 = self._accelerations(t2, t3, v0, v1, v2, tau)
         v0 += dt * a0
         v1 += dt * a1
         v2 += dt * a2
-        return (np.array((d1 + dt * v0, t2 + dt * v1, t3 + dt * v2)), np.array((v0, v1, v2)))
+        return (d1 + dt * v0, t2 + dt * v1, t3 + dt * v2), (v0, v1, v2)

@@ -29,6 +29,7 @@ import numpy as np
 SPACE_DIM = 3  # the tip moves in 3-D Cartesian space
 TUMOR_LABEL_PREFIX = 'tumor/'
 DEPTH_LABEL_PREFIX = 'depth/'
+_ZERO_ROW = (0.0, 0.0, 0.0)
 
 
 class ConstraintKind(enum.Enum):
@@ -182,19 +183,20 @@ class SafeSet:
             raise ValueError(f'position must have shape (3,), got {point.shape}')
         # Plain floats: a handful of rows at 1 kHz, where numpy's per-call overhead dominates.
         # The same operations in the same order as values(), so both are bitwise equal.
-        x, y, z = float(point[0]), float(point[1]), float(point[2])
-        size = len(self._rows)
-        values = np.empty(size)
-        gradients = np.zeros((size, SPACE_DIM))
-        for row, (cx, cy, cz, radius, sign) in enumerate(self._rows):
+        x, y, z = point.tolist()
+        values = []
+        components = []  # row-major (m, 3), built as one list: one array conversion
+        for cx, cy, cz, radius, sign in self._rows:
             dx, dy, dz = x - cx, y - cy, z - cz
             distance = math.sqrt(dx * dx + dy * dy + dz * dz)
-            values[row] = sign * (distance - radius)
+            values.append(sign * (distance - radius))
             # Zero where the distance is zero: any unit vector would be an arbitrary choice.
             if distance != 0.0:  # NaN divides, giving NaN
-                gradients[row] = (dx / distance * sign, dy / distance * sign,
-                                  dz / distance * sign)
-        return values, gradients
+                components += (dx / distance * sign, dy / distance * sign, dz / distance * sign)
+            else:
+                components += _ZERO_ROW
+        # Lists of floats (or empty) convert to float64 without a dtype argument (~40 ns less).
+        return np.array(values), np.array(components).reshape(len(values), SPACE_DIM)
 
     def values(self, position: Any) -> np.ndarray:
         """
@@ -236,6 +238,16 @@ class ConstraintActivation:
         """
         self._is_depth = safe_set.is_depth
         self._entered = np.zeros(safe_set.size, dtype=bool)
+        # The DEPTH rows not entered yet, and the current mask: update() only has to look at
+        # those rows and copy the mask (numpy costs ~0.3 us per operation at this size).
+        self._pending: list[int] = []
+        self._active = self._is_depth.copy()
+        self._sync()
+
+    def _sync(self) -> None:
+        """Recompute the pending rows and the active mask from the latches."""
+        self._pending = np.flatnonzero(self._is_depth & ~self._entered).tolist()
+        self._active = ~self._is_depth | self._entered
 
     def update(self, values: Any) -> np.ndarray:
         """
@@ -252,8 +264,12 @@ class ConstraintActivation:
             raise ValueError(
                 f'values must have shape {self._entered.shape}, got {current.shape}'
             )
-        self._entered |= self._is_depth & (current >= 0.0)
-        return self.active
+        if self._pending:
+            entered = [row for row in self._pending if current[row] >= 0.0]
+            if entered:
+                self._entered[entered] = True
+                self._sync()
+        return self._active.copy()
 
     @property
     def active(self) -> np.ndarray:
@@ -263,6 +279,7 @@ class ConstraintActivation:
     def reset(self) -> None:
         """Forget every entry: ``DEPTH`` constraints are inactive again until re-entered."""
         self._entered[:] = False
+        self._sync()
 
 
 def activation_mask_over_time(safe_set: SafeSet, values_over_time: Any) -> np.ndarray:

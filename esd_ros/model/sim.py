@@ -30,6 +30,9 @@ from esd_ros.model.safe_set import ConstraintActivation, SafeSet
 from esd_ros.model.scenario import Scenario
 from esd_ros.model.timebase import period_ns, seconds, tick_count
 
+# The 3-vectors simulate() records per tick, in its recording order.
+_VECTOR_COLUMNS = ('q', 'qd', 'x', 'xd_meas', 'ref', 'desired', 'safe', 'effort')
+
 
 @dataclass(frozen=True)
 class SimConfig:
@@ -116,12 +119,14 @@ def simulate(scenario: Scenario, config: SimConfig | None = None) -> SimTrajecto
     final_tick = tick_count(run_s, tick_period_ns)
 
     rows = final_tick + 1
-    time_ns = np.zeros(rows, dtype=np.int64)
-    arrays = {name: np.zeros((rows, 3)) for name in (
-        'q', 'qd', 'x', 'xd_meas', 'ref', 'desired', 'safe', 'effort')}
-    barrier_values = np.zeros((rows, safe_set.size))
-    statuses = np.zeros(rows, dtype=np.int64)
+    # Recorded as flat Python floats, one array conversion at the end: ~0.1 us per vector per
+    # tick instead of ~0.3 us for a numpy row assignment.
+    vectors: list[float] = []  # per tick: the _VECTOR_COLUMNS, 3 floats each
+    barrier_rows: list[float] = []
+    time_ns: list[int] = []
+    statuses: list[int] = []
     start_ns = plant.time_ns
+    limits = robot.limits
     for tick in range(rows):
         state = plant.state
         position = state.tip_position
@@ -134,32 +139,37 @@ def simulate(scenario: Scenario, config: SimConfig | None = None) -> SimTrajecto
             state.joint_positions, state.joint_velocities,
             controller.effort(state.joint_positions, state.joint_velocities,
                               result.safe_velocity),
-            robot.limits,
+            limits,
         )
-        time_ns[tick] = state.time_ns
-        for name, value in (
-            ('q', state.joint_positions), ('qd', state.joint_velocities), ('x', position),
-            ('xd_meas', state.tip_velocity), ('ref', reference), ('desired', desired),
-            ('safe', result.safe_velocity), ('effort', effort),
-        ):
-            arrays[name][tick] = value
-        barrier_values[tick] = values
-        statuses[tick] = int(result.status)
+        time_ns.append(state.time_ns)
+        vectors += state.joint_positions.tolist()
+        vectors += state.joint_velocities.tolist()
+        vectors += position.tolist()
+        vectors += state.tip_velocity.tolist()
+        vectors += reference.tolist()
+        vectors += desired.tolist()
+        vectors += result.safe_velocity.tolist()
+        vectors += effort.tolist()
+        barrier_rows += values.tolist()
+        statuses.append(int(result.status))
         if tick < final_tick:
             plant.step(effort)
+    table = np.array(vectors, dtype=np.float64).reshape(rows, len(_VECTOR_COLUMNS), 3)
+    columns = {name: np.ascontiguousarray(table[:, index])
+               for index, name in enumerate(_VECTOR_COLUMNS)}
     return SimTrajectory(
         labels=safe_set.labels,
-        time_ns=time_ns,
-        joint_positions=arrays['q'],
-        joint_velocities=arrays['qd'],
-        tip_positions=arrays['x'],
-        tip_velocities=arrays['xd_meas'],
-        references=arrays['ref'],
-        desired_velocities=arrays['desired'],
-        safe_velocities=arrays['safe'],
-        efforts=arrays['effort'],
-        barrier_values=barrier_values,
-        statuses=statuses,
+        time_ns=np.array(time_ns, dtype=np.int64),
+        joint_positions=columns['q'],
+        joint_velocities=columns['qd'],
+        tip_positions=columns['x'],
+        tip_velocities=columns['xd_meas'],
+        references=columns['ref'],
+        desired_velocities=columns['desired'],
+        safe_velocities=columns['safe'],
+        efforts=columns['effort'],
+        barrier_values=np.array(barrier_rows, dtype=np.float64).reshape(rows, safe_set.size),
+        statuses=np.array(statuses, dtype=np.int64),
     )
 
 
