@@ -41,6 +41,7 @@ velocity_controller:
     rate_hz: 1000.0             # Hz, realtime rate of the effort commands
     phase: 0.75
     input_timeout: 0.05         # s, an older /safe_twist or /joint_states: zero effort
+    latency_trace: ''           # CSV of every command sent, with its state's stamp ('' = off)
     diagnostics_period: 1.0     # s
 
 endoscope_plant:
@@ -54,6 +55,7 @@ endoscope_plant:
     autostart: true             # start once the loop (and the recorder) is connected
     wait_for_recorder: true     # autostart: also wait for a recorder on the per-tick topics
     wait_for_graph: true        # realtime: start once the loop is connected (false: at once)
+    latency_trace: ''           # CSV of every command received, with its arrival ('' = off)
     diagnostics_period: 1.0     # s
 
 recorder:

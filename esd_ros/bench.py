@@ -22,6 +22,7 @@ why in ``<section>_error``; the others still run. Nothing here is part of the te
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 import gc
@@ -83,19 +84,20 @@ class BenchSettings:
     crossprocess_s: float         # wall s of the cross-process realtime run
     verify_bag_s: float           # simulated s of the bag `esd verify` reads (from lockstep)
     verify_repeats: int           # timed verifications (one more: warm-up)
+    scheduling_s: float           # wall s of the bare 1 kHz loop (the machine's own punctuality)
 
 
 FULL = BenchSettings(
     filter_problems=200, filter_repeats=40, model_runs=5, model_run_s=2.0, pure_sim_s=None,
     lockstep_s={'events': 30.0, 'single': 5.0}, rate_scaling_s=2.0, realtime_s=10.0,
     crossprocess_s=10.0,
-    verify_bag_s=30.0, verify_repeats=3,
+    verify_bag_s=30.0, verify_repeats=3, scheduling_s=5.0,
 )
 QUICK = BenchSettings(
     filter_problems=40, filter_repeats=5, model_runs=2, model_run_s=0.5, pure_sim_s=1.0,
     lockstep_s={'events': 1.0, 'single': 0.5}, rate_scaling_s=0.2, realtime_s=1.0,
     crossprocess_s=1.0,
-    verify_bag_s=1.0, verify_repeats=1,
+    verify_bag_s=1.0, verify_repeats=1, scheduling_s=0.5,
 )
 
 
@@ -562,36 +564,36 @@ def command_latencies(controller_trace: Path, plant_trace: Path) -> CommandLaten
     The two traces are the nodes' ``latency_trace`` files (esd_ros.nodes.common.CommandTrace):
     the controller's line gives the stamp of the joint state each command was computed from,
     the plant's the time it arrived. /joint_command has no header, so a command is identified
-    by its three efforts (exact ``repr`` floats); a value sent twice is ambiguous and dropped.
+    by its three efforts (exact ``repr`` floats); the same efforts sent more than once (a robot
+    at rest, saturated efforts, zero-effort holds) are matched in order, as the one reliable
+    writer delivers them.
 
     :param controller_trace: the velocity_controller's trace.
     :param plant_trace: the endoscope_plant's trace.
     :return: per matched command, in ms.
     :raises ValueError: naming the file and line of a malformed trace line.
     """
-    sent: dict[tuple[str, str, str], tuple[int, int] | None] = {}
-    for key, fields in _trace_lines(controller_trace, TRACE_SENT, 3):
-        stamp_ns, sent_ns = fields
+    sent: dict[tuple[str, str, str], deque[tuple[int, int]]] = {}
+    for key, (stamp_ns, sent_ns) in _trace_lines(controller_trace, TRACE_SENT, 3):
+        sent.setdefault(key, deque()).append((stamp_ns, sent_ns))
+    totals, computes, transports = [], [], []
+    for key, (received_ns,) in _trace_lines(plant_trace, TRACE_RECEIVED, 2):
+        pending = sent.get(key)
+        if not pending:
+            continue  # sent before the trace began, or not by this controller
+        stamp_ns, sent_ns = pending.popleft()
         if stamp_ns < 0:
             continue  # a zero-effort hold answers no state
-        sent[key] = None if key in sent else (stamp_ns, sent_ns)
-    totals, computes, transports = [], [], []
-    seen: set[tuple[str, str, str]] = set()
-    for key, (received_ns,) in _trace_lines(plant_trace, TRACE_RECEIVED, 2):
-        match = sent.get(key)
-        if match is None or key in seen:
-            continue
-        seen.add(key)
-        stamp_ns, sent_ns = match
         totals.append(received_ns - stamp_ns)
         computes.append(sent_ns - stamp_ns)
         transports.append(received_ns - sent_ns)
+    unmatched = sum(1 for pending in sent.values() for stamp_ns, _ in pending if stamp_ns >= 0)
     return CommandLatencies(
         total_ms=np.asarray(totals, dtype=float) / NS_PER_MS,
         compute_ms=np.asarray(computes, dtype=float) / NS_PER_MS,
         transport_ms=np.asarray(transports, dtype=float) / NS_PER_MS,
-        sent=len(sent),
-        unmatched=len(sent) - len(seen),
+        sent=len(totals) + unmatched,
+        unmatched=unmatched,
     )
 
 
@@ -615,9 +617,11 @@ def trace_parameters(trace_dir: Path) -> dict[str, dict[str, Any]]:
     }
 
 
-# Commands sent but never matched at the plant beyond this share mean the traces do not
-# describe the run (a node that died, a lossy link): no latency is reported then.
-MAX_UNMATCHED_SHARE = 0.05
+# A command can go unmatched: superseded in the plant's keep-last queue (depth 10) while its
+# process was starved (the plant only ever applies the latest), or in flight when the run
+# ended. Beyond this share the traces do not describe the run (a node that died, a lossy
+# link): no latency is reported then.
+MAX_UNMATCHED_SHARE = 0.2
 
 
 def _latency_figures(trace_dir: Path, suffix: str) -> dict[str, Any]:
@@ -681,7 +685,47 @@ def bench_realtime(settings: BenchSettings, work_dir: Path) -> dict[str, Any]:
                                         for name, loop in loops.items()},
     }
     out.update(_latency_figures(traces, 'inprocess'))
+    out.update(scheduling_floor(settings.scheduling_s))
     return out
+
+
+# The bare loop's sleep ends this long before its slot; it spins the rest (sleep overshoots).
+SCHEDULING_SPIN_NS = 150_000
+SCHEDULING_LATE_NS = 500_000  # late, as for the plant's ticks: half a 1 kHz period
+
+
+def scheduling_floor(duration_s: float) -> dict[str, Any]:
+    """
+    Measure what this machine gives any 1 kHz loop: a bare Python loop, no ROS, no work.
+
+    It sleeps to ``SCHEDULING_SPIN_NS`` before each slot of an absolute 1 ms grid and spins the
+    rest, so its lateness is the operating system's (and a virtual machine's) scheduling alone:
+    no node can be more punctual than this on the same machine at the same time.
+
+    :param duration_s: how long to run (wall s).
+    :return: the share of slots reached within half a period, and the lateness p99 and max.
+    """
+    clock = time.monotonic_ns
+    period = round(NS_PER_S / BENCH_RATE_HZ)
+    slots = max(1, round(duration_s * BENCH_RATE_HZ))
+    late = np.zeros(slots, dtype=np.int64)
+    start = clock()
+    for slot in range(slots):
+        target = start + (slot + 1) * period
+        while True:
+            remaining = target - clock()
+            if remaining <= 0:
+                break
+            if remaining > SCHEDULING_SPIN_NS:
+                time.sleep((remaining - SCHEDULING_SPIN_NS) / NS_PER_S)
+        late[slot] = clock() - target
+    p99, top = np.percentile(late, [99, 100]) / NS_PER_MS
+    return {
+        'machine_1khz_loop_on_time_fraction': round(float(np.mean(late <= SCHEDULING_LATE_NS)),
+                                                    5),
+        'machine_1khz_loop_late_p99_ms': round(float(p99), 3),
+        'machine_1khz_loop_late_max_ms': round(float(top), 3),
+    }
 
 
 def bench_crossprocess(settings: BenchSettings, work_dir: Path) -> dict[str, Any]:
@@ -732,6 +776,7 @@ def format_table(result: dict[str, Any]) -> str:
         ('lockstep_speed_factor', 'sim-s/s', '>= 5'),
         ('pure_sim_speed_factor', 'sim-s/s', '>= 50'),
         ('realtime_1khz_on_time_fraction', '', '>= 0.995'),
+        ('machine_1khz_loop_on_time_fraction', '', '(a bare loop: the ceiling)'),
         ('latency_p99_ms_inprocess', 'ms', '<= 1'),
         ('latency_p99_ms_crossprocess', 'ms', '<= 2'),
         ('verify_msgs_per_s', 'msg/s', '>= 200000'),

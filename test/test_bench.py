@@ -74,18 +74,22 @@ def test_command_latencies_match_commands_by_their_floats(tmp_path) -> None:
         'sent,0.0,0.0,0.0,-1,2750000',          # a hold answers no state
         'sent,0.4,0.5,0.6,2000000,3750000',     # never arrives
         'sent,0.7,0.8,0.9,3000000,4750000',
+        'sent,0.0,0.0,0.0,4000000,5750000',     # a computed zero, same floats as the hold
+        'sent,0.7,0.8,0.9,5000000,6750000',     # the same efforts again (a robot at rest)
     ], [
-        'received,0.7,0.8,0.9,4800000',          # arrives first
-        'received,0.0,0.0,0.0,2800000',
+        'received,0.7,0.8,0.9,4800000',          # arrives before an earlier command
+        'received,0.0,0.0,0.0,2800000',          # the hold
         'received,0.1,0.2,0.3,1900000',
-        'received,0.1,0.2,0.3,9900000',          # a duplicate delivery counts once
+        'received,0.0,0.0,0.0,5900000',          # the computed zero
+        'received,0.7,0.8,0.9,6900000',          # the second of the same efforts
+        'received,0.9,0.9,0.9,7000000',          # not this controller's
     ])
     latencies = command_latencies(controller, plant)
-    assert latencies.sent == 3
+    assert latencies.sent == 5
     assert latencies.unmatched == 1
-    assert sorted(latencies.total_ms.tolist()) == [0.9, 1.8]
-    assert sorted(latencies.compute_ms.tolist()) == [0.75, 1.75]
-    assert sorted(latencies.transport_ms.tolist()) == [0.05, 0.15]
+    assert sorted(latencies.total_ms.tolist()) == [0.9, 1.8, 1.9, 1.9]
+    assert sorted(latencies.compute_ms.tolist()) == [0.75, 1.75, 1.75, 1.75]
+    assert sorted(latencies.transport_ms.tolist()) == [0.05, 0.15, 0.15, 0.15]
 
 
 def test_command_latencies_name_the_bad_line(tmp_path) -> None:
