@@ -38,6 +38,10 @@ from esd_ros.topics import CLOCK, DIAGNOSTICS, TOPICS
 SPIN_TIMEOUT_S = 0.05
 DEFAULT_CONNECT_TIMEOUT_S = 15.0
 DEFAULT_STALL_TIMEOUT_S = 10.0
+# How often the run looks for publishers outside the process on topics recorded at the
+# publishers (a graph query): lockstep every this many ticks, at most every period of wall time.
+FOREIGN_CHECK_TICKS = 100
+FOREIGN_CHECK_PERIOD_S = 0.5
 
 
 class GraphError(RuntimeError):
@@ -91,6 +95,9 @@ class GraphRunResult:
     interrupted: bool
     loops: tuple[LoopReport, ...] = ()   # realtime: one per timer-driven node
     dropped_periods: int = 0    # realtime: plant periods skipped after stalls beyond its catch-up
+    # Recorded at the publishers, yet published from outside the process too (found during the
+    # run): the bag lacks those outside messages.
+    unrecorded_foreign_topics: tuple[str, ...] = ()
 
     @property
     def speed_factor(self) -> float:
@@ -142,6 +149,9 @@ class InProcessGraph:
         self.nodes: list[Node] = []
         self.executor = None
         self._clock_subscribers = 0
+        self._tapped: dict[str, list[CountedPublisher]] = {}
+        self._unrecorded_foreign: list[str] = []
+        self._next_foreign_check = 0.0
         self._stop_requested = False
         try:
             self._create_nodes()
@@ -229,6 +239,7 @@ class InProcessGraph:
                 tap = _record_tap(record)
             for sender in senders:
                 sender.set_tap(tap)
+            self._tapped[topic] = senders
 
     def _share_sim_clock(self) -> TimeSource | None:
         """
@@ -264,6 +275,41 @@ class InProcessGraph:
         expected[DIAGNOSTICS] = int(DIAGNOSTICS in recorded)
         return expected
 
+    def _foreign_topics(self) -> list[str]:
+        """:return: the topics recorded at the publishers that also have other publishers."""
+        return [topic for topic, senders in self._tapped.items()
+                if self.plant.count_publishers(topic) > len(senders)]
+
+    def _subscribe_foreign_topics(self) -> bool:
+        """
+        Before the run: record a topic someone outside this process publishes by subscription.
+
+        :return: whether a topic was moved (its subscription has yet to match).
+        :raises GraphError: for /clock in lockstep: a second sim clock on the domain.
+        """
+        foreign = self._foreign_topics()
+        for topic in foreign:
+            if topic == CLOCK and self.options.mode is RunMode.LOCKSTEP:
+                raise GraphError('another process publishes /clock on this ROS domain: a lockstep '
+                                 'graph must be the only sim clock (use another ROS_DOMAIN_ID)')
+            for sender in self._tapped.pop(topic):
+                sender.clear_tap()
+            self.recorder.record_by_subscription(topic)
+        return bool(foreign)
+
+    def _check_foreign_publishers(self) -> None:
+        """During the run: say so when a topic recorded at the publishers gets another one."""
+        now = time.monotonic()
+        if now < self._next_foreign_check:
+            return
+        self._next_foreign_check = now + FOREIGN_CHECK_PERIOD_S
+        for topic in self._foreign_topics():
+            if topic not in self._unrecorded_foreign:
+                self._unrecorded_foreign.append(topic)
+                self.recorder.get_logger().error(
+                    f'{topic} has a publisher outside this process since the run started: its '
+                    'messages are not in the bag (record_at_publishers=False records them)')
+
     def connected(self) -> bool:
         """:return: whether every topic has all the subscriptions the graph expects."""
         return all(
@@ -278,7 +324,7 @@ class InProcessGraph:
         :raises GraphError: after the connect timeout, naming the topics still missing readers.
         """
         deadline = time.monotonic() + self.options.connect_timeout_s
-        while not self.connected():
+        while self._subscribe_foreign_topics() or not self.connected():
             if self._stop_requested:
                 raise KeyboardInterrupt
             if time.monotonic() > deadline:
@@ -335,6 +381,7 @@ class InProcessGraph:
             interrupted=interrupted,
             loops=self.loop_reports(wall_end - wall_start),
             dropped_periods=self.plant.dropped_periods,
+            unrecorded_foreign_topics=tuple(self._unrecorded_foreign),
         )
 
     def _run_lockstep(self, on_spin: Callable[[], None] | None) -> None:
@@ -349,6 +396,8 @@ class InProcessGraph:
             tick = self.plant.tick
             if tick != last_tick:
                 last_tick, last_progress = tick, time.monotonic()
+                if self._tapped and tick % FOREIGN_CHECK_TICKS == 0:
+                    self._check_foreign_publishers()
             elif time.monotonic() - last_progress > self.options.stall_timeout_s:
                 raise GraphError(
                     f'lockstep stalled at tick {tick}: no command for '
@@ -368,6 +417,8 @@ class InProcessGraph:
                 raise KeyboardInterrupt
             if on_spin is not None:
                 on_spin()
+            if self._tapped:
+                self._check_foreign_publishers()
 
     @property
     def timed_nodes(self) -> tuple[Node, ...]:

@@ -152,3 +152,88 @@ def test_recording_at_the_publishers_gives_the_subscribers_bag(graph_runs) -> No
     assert set(timed[0]) == set(timed[1])
     for topic, messages in timed[0].items():
         assert messages == timed[1][topic], topic
+
+
+def _outside_publisher(topic: str):
+    """Make a publisher in a context of its own: to the graph, one outside its process."""
+    import rclpy
+    from rclpy.context import Context
+
+    from esd_ros.topics import TOPICS, topic_qos
+
+    context = Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node('outside_publisher', context=context)
+    publisher = node.create_publisher(TOPICS[topic].message_class, topic, topic_qos(topic))
+    return context, node, publisher
+
+
+def _poll(condition, what: str, timeout_s: float = 10.0) -> None:
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < deadline, what
+        time.sleep(0.01)
+
+
+def test_a_topic_with_an_outside_publisher_is_recorded_by_subscription(tmp_path) -> None:
+    """Record what a publisher outside the process sends on a per-tick topic, with the rest."""
+    from geometry_msgs.msg import PointStamped
+    import rclpy
+
+    from esd_ros.graph import GraphOptions, InProcessGraph
+    from esd_ros.model.scenario import resolve_scenario_path
+    from esd_ros.topics import REFERENCE
+
+    context, node, publisher = _outside_publisher(REFERENCE)
+    injected = PointStamped()
+    injected.header.frame_id = 'injected'
+    try:
+        options = GraphOptions(scenario=str(resolve_scenario_path('scenario1')),
+                               bag=tmp_path / 'bag', duration=0.3)
+        with InProcessGraph(options) as graph:
+            _poll(lambda: graph.plant.count_publishers(REFERENCE) >= 2,
+                  'the outside publisher was never discovered')
+            sent = []
+
+            def inject() -> None:
+                if not sent and graph.plant.tick >= 100:
+                    publisher.publish(injected)
+                    sent.append(graph.plant.tick)
+
+            result = graph.run(on_spin=inject)
+        assert sent and result.unrecorded_foreign_topics == ()
+        frames = [message.header.frame_id
+                  for _, _, message in iter_messages(tmp_path / 'bag', {REFERENCE})]
+        assert frames.count('injected') == 1
+        assert len(frames) == result.ticks + 2  # every tick's reference and the injected one
+    finally:
+        node.destroy_node()
+        rclpy.shutdown(context=context)
+
+
+def test_an_outside_publisher_joining_during_the_run_is_reported(tmp_path) -> None:
+    """Say which topic recorded at the publishers got an outside publisher during the run."""
+    import rclpy
+
+    from esd_ros.graph import GraphOptions, InProcessGraph
+    from esd_ros.model.scenario import resolve_scenario_path
+    from esd_ros.topics import REFERENCE
+
+    outside: list = []
+    try:
+        options = GraphOptions(scenario=str(resolve_scenario_path('scenario1')),
+                               bag=tmp_path / 'bag', duration=3.0)
+        with InProcessGraph(options) as graph:
+
+            def join() -> None:
+                if not outside and graph.plant.tick >= 100:
+                    outside.extend(_outside_publisher(REFERENCE))
+
+            result = graph.run(on_spin=join)
+        assert result.unrecorded_foreign_topics == (REFERENCE,)
+    finally:
+        if outside:
+            outside[1].destroy_node()
+            rclpy.shutdown(context=outside[0])

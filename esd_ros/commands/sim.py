@@ -71,6 +71,9 @@ def command_sim(args: argparse.Namespace) -> int:
     if result.loops:
         print(f'  plant physics: every period integrated, {result.dropped_periods} dropped '
               '(stalls of the process beyond its catch-up)')
+    for topic in result.unrecorded_foreign_topics:
+        error(f'{topic}: a publisher outside this process joined during the run; the bag lacks '
+              'its messages')
     return print_verdict(report, bag, interrupted=result.interrupted,
                          stopped='the bag holds every message received until Ctrl-C')
 

@@ -818,6 +818,17 @@ class CountedPublisher:
                                f'({self.count} messages sent)')
         self._tap = tap
 
+    def clear_tap(self) -> None:
+        """
+        Publish plainly again, before anything was published.
+
+        :raises RuntimeError: if something was published already (through the tap).
+        """
+        if self.count:
+            raise RuntimeError(f'{self.topic}: a tap can only be cleared before the first '
+                               f'publish ({self.count} messages sent)')
+        self._tap = None
+
     def publish(self, msg: Any) -> None:
         """
         Publish and count.

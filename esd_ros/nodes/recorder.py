@@ -57,6 +57,8 @@ class RecorderNode(Node):
             low=1, high=1000000, read_only=True,
         )
         specs = {spec.name: spec for spec in RECORDED_TOPICS}
+        self._specs = specs
+        self._queue_depth = queue_depth
         decimated = [topic for topic in decimated if topic]
         unknown_decimated = [topic for topic in decimated if topic not in topics]
         if unknown_decimated:
@@ -141,6 +143,20 @@ class RecorderNode(Node):
         if subscription is not None:
             self.destroy_subscription(subscription)
         return record
+
+    def record_by_subscription(self, topic: str) -> None:
+        """
+        Record a topic through a subscription again (undo :meth:`record_at_publisher`).
+
+        :param topic: a recorded topic.
+        """
+        if topic in self._topic_subscriptions or topic not in self._recorders:
+            return
+        spec = self._specs[topic]
+        self._topic_subscriptions[topic] = self.create_subscription(
+            spec.message_class, topic, self._recorders[topic],
+            topic_qos(topic, depth=self._queue_depth), raw=True,
+        )
 
     @property
     def total_messages(self) -> int:
