@@ -16,6 +16,7 @@ from __future__ import annotations
 import enum
 import os
 from pathlib import Path
+import struct
 import threading
 import time
 
@@ -38,6 +39,13 @@ DEFAULT_FLUSH_PERIOD_S = 0.25        # s of wall time: the bound on what a SIGKI
 DEFAULT_MAX_CHUNK_BYTES = 256 * 1024  # uncompressed chunk size that forces a flush
 # rosbag2 writes an unset QoS duration as the largest representable time.
 _INFINITE_DURATION = QosTime(sec=9223372036, nsec=854775807)
+# One MCAP Message record ahead of its data: opcode 0x05, record length, channel id, sequence
+# (0, as rosbags writes it), log time, publish time.
+_MESSAGE_RECORD = struct.Struct('<BQHIQQ')
+_MESSAGE_OPCODE = 0x05
+_MESSAGE_FIELDS_BYTES = _MESSAGE_RECORD.size - 9  # what the record length counts before data
+# rosbags closes a chunk beyond this many uncompressed bytes (its McapWriter.write).
+_ROSBAGS_CHUNK_LIMIT = 2**20
 
 
 class Compression(enum.Enum):
@@ -177,14 +185,44 @@ class BagWriter:
         with self._lock:
             if self._closed:
                 return
-            self._writer.write(connection, time_ns, serialized)
-            now = time.monotonic()
             storage = self._writer.storage
+            self._write_record(storage, connection.id, time_ns, serialized)
+            now = time.monotonic()
             if (
                 now - self._last_flush >= self._flush_period_s
                 or storage.chunk.bio.tell() >= self._max_chunk_bytes
             ):
                 self._flush(storage, now)
+
+    def _write_record(self, storage: object, channel: int, time_ns: int, data: bytes) -> None:
+        # What rosbags' Writer.write and McapWriter.write do for one message, the same bytes
+        # and bookkeeping (test_bag_writer compares the files), in one struct.pack instead of
+        # six small BytesIO writes: ~5 us -> ~1.5 us per message, on every recorded message.
+        # rosbags is pinned to 0.11.x in setup.py for this; its MESSAGE compression mode (which
+        # would compress here) is never used.
+        writer = self._writer
+        chunk = storage.chunk
+        bio = chunk.bio
+        if time_ns < storage.message_start_time:
+            storage.message_start_time = time_ns
+        if time_ns > storage.message_end_time:
+            storage.message_end_time = time_ns
+        storage.channel_stats[channel] += 1
+        if time_ns < chunk.message_start_time:
+            chunk.message_start_time = time_ns
+        if time_ns > chunk.message_end_time:
+            chunk.message_end_time = time_ns
+        chunk.msgs[channel].append((time_ns, bio.tell()))
+        bio.write(_MESSAGE_RECORD.pack(_MESSAGE_OPCODE, _MESSAGE_FIELDS_BYTES + len(data),
+                                       channel, 0, time_ns, time_ns))
+        bio.write(data)
+        if bio.tell() > _ROSBAGS_CHUNK_LIMIT:
+            storage.close_chunk()
+        writer.counts[channel] += 1
+        if time_ns < writer.min_timestamp:
+            writer.min_timestamp = time_ns
+        if time_ns > writer.max_timestamp:
+            writer.max_timestamp = time_ns
 
     def flush_if_due(self) -> None:
         """Flush the pending chunk if the flush period has passed (call from a timer)."""
