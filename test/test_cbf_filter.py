@@ -77,6 +77,17 @@ def active_slack(result_velocity, values, gradients, active, alpha):
     return (gradients @ result_velocity + alpha * np.asarray(values))[active]
 
 
+# Ulps of the largest term that two evaluations of grad . v + alpha h may differ by (the filter
+# sums on Python floats, numpy's matmul with fused multiply-adds).
+ROUNDING_ULPS = 8
+
+
+def slack_rounding(result_velocity, values, gradients, active, alpha):
+    """Bound how far rounding alone can move a slack (~1e-18 m/s at mm/s, more on huge ones)."""
+    terms = np.abs(gradients) @ np.abs(result_velocity) + alpha * np.abs(np.asarray(values))
+    return (ROUNDING_ULPS * np.finfo(float).eps * terms)[active]
+
+
 # --- problem generation --------------------------------------------------------------------
 
 unit_component = st.floats(-1.0, 1.0, allow_nan=False, allow_infinity=False)
@@ -139,8 +150,9 @@ def check_against_reference(result, reference, values, gradients, active, alpha)
     assert np.all(result.constraint_slack[~active] == math.inf)
     if result.status in (FilterStatus.NOMINAL, FilterStatus.ACTIVE):
         slack = active_slack(result.safe_velocity, values, gradients, active, alpha)
-        assert np.all(slack >= -CONSTRAINT_TOLERANCE)
-        np.testing.assert_allclose(result.constraint_slack[active], slack, rtol=0, atol=1e-15)
+        rounding = slack_rounding(result.safe_velocity, values, gradients, active, alpha)
+        assert np.all(slack >= -(CONSTRAINT_TOLERANCE + rounding))
+        assert np.all(np.abs(result.constraint_slack[active] - slack) <= 1e-15 + rounding)
     if reference is None:
         # Infeasible (a depth row latched outside can conflict with a tumor): hold or a
         # velocity that is still safe to the tolerance.

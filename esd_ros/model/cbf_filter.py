@@ -350,42 +350,34 @@ class CbfSafetyFilter:
                 solve_time_s=0.0,
             )
         desired, values, gradients, mask, rows, largest_gradient, arrays = inputs
-        # Row i requires grad_i . v >= bound_i. Python floats from here on: a handful of rows at
-        # 1 kHz, where every numpy call costs ~0.5 us; numpy's elementwise -alpha h is the same
-        # float operation.
-        if self._robust:
-            bound = self._bounds(*arrays).tolist()
-        else:
-            negative_alpha = -self._alpha
-            bound = [negative_alpha * value for value in values]
-        # Inactive rows get +inf slack; NaN (from absurd parameters) fails >= 0 and gets solved.
-        d0, d1, d2 = desired
-        slack = []
-        nominal = True
-        for k, (g0, g1, g2) in enumerate(gradients):
-            if mask[k]:
-                row_slack = g0 * d0 + g1 * d1 + g2 * d2 - bound[k]
-                if not row_slack >= 0.0:
-                    nominal = False
-                slack.append(row_slack)
-            else:
-                slack.append(math.inf)
-        if nominal:
-            return _make_result(np.array(desired), FilterStatus.NOMINAL, np.array(slack), 0.0,
-                                None)
+        desired_array, value_array, gradient_array, mask_array = arrays
+        # Row i requires grad_i . v >= bound_i.
+        bound_array = (self._bounds(value_array, gradient_array) if self._robust
+                       else -self._alpha * value_array)
+        # The slacks (and the NOMINAL decision) in numpy, as the check below and every test
+        # compute them: numpy's matmul rounds differently from a Python sum (fused multiply-
+        # adds), so this keeps one definition of a slack bit for bit. Inactive rows get +inf
+        # slack.
+        slack = gradient_array @ desired_array
+        slack -= bound_array
+        if rows is not None:
+            slack[~mask_array] = np.inf
+        if all(value >= 0.0 for value in slack.tolist()):  # NaN fails: solved (then held)
+            return _make_result(desired_array.copy(), FilterStatus.NOMINAL, slack, 0.0, None)
+        bound = bound_array.tolist()
 
         start = time.perf_counter()
         self._answered_by = None
         velocity = self._solve(desired, bound, gradients, mask, rows, largest_gradient)
-        checked = None if velocity is None else self._checked_slack(velocity, gradients, bound,
-                                                                    mask)
+        checked = None if velocity is None else self._checked_slack(
+            velocity, gradient_array, bound_array, mask_array, rows)
         if checked is None and self._answered_by is SolverKind.EXACT:
             # A certified exact answer failed the independent check (not seen in testing): the
             # general path gets the problem.
             self._answered_by = SolverKind.OSQP
             velocity = self._solve_osqp(desired, bound, gradients, mask)
-            checked = None if velocity is None else self._checked_slack(velocity, gradients,
-                                                                        bound, mask)
+            checked = None if velocity is None else self._checked_slack(
+                velocity, gradient_array, bound_array, mask_array, rows)
         solve_time = time.perf_counter() - start
         if velocity is None:
             return self._hold(FilterStatus.HOLD_INFEASIBLE, bound, mask, solve_time)
@@ -414,34 +406,34 @@ class CbfSafetyFilter:
     def _checked_slack(
         self,
         velocity: np.ndarray,
-        gradients: list[list[float]],
-        bound: list[float],
-        mask: list[bool],
+        gradients: np.ndarray,
+        bound: np.ndarray,
+        mask: np.ndarray,
+        rows: list[int] | None,
     ) -> np.ndarray | None:
         """
         Check a solver's answer independently of the solver.
 
         :param velocity: The answer (3,), m/s.
-        :param gradients: Constraint gradients, m rows of 3 floats.
-        :param bound: Lower bounds (m floats), m/s.
-        :param mask: Active rows (m flags).
+        :param gradients: Constraint gradients (m, 3).
+        :param bound: Lower bounds (m,), m/s.
+        :param mask: Active rows (m,) of dtype bool.
+        :param rows: None if every row is active (no masking needed).
         :return: The slack ``grad_i . v - bound_i`` (``+inf`` for inactive rows) if the velocity
             is finite and satisfies every active row to the check tolerance, else ``None``.
         """
         v0, v1, v2 = velocity.tolist()
         if not (math.isfinite(v0) and math.isfinite(v1) and math.isfinite(v2)):
             return None
+        slack = gradients @ velocity
+        slack -= bound
+        if rows is not None:
+            slack[~mask] = np.inf
+        # Every element compared: min() of a list may skip a NaN, which fails >= here.
         floor = -self._check_tolerance
-        slack = []
-        for k, (g0, g1, g2) in enumerate(gradients):
-            if mask[k]:
-                row_slack = g0 * v0 + g1 * v1 + g2 * v2 - bound[k]
-                if not row_slack >= floor:  # NaN fails too
-                    return None
-                slack.append(row_slack)
-            else:
-                slack.append(math.inf)
-        return np.array(slack)
+        if not all(value >= floor for value in slack.tolist()):
+            return None
+        return slack
 
     def _setup_solver(self, m: int) -> osqp.OSQP:
         """
@@ -748,7 +740,7 @@ class CbfSafetyFilter:
         if not all(flags):
             rows = [index for index, flag in enumerate(flags) if flag]
         return (desired_floats, value_floats, gradients.tolist(), flags, rows, largest_gradient,
-                (values, gradients))
+                (desired, values, gradients, mask))
 
 def _is_real(value: Any) -> bool:
     """
