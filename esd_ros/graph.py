@@ -63,8 +63,8 @@ class GraphOptions:
     stall_timeout_s: float = DEFAULT_STALL_TIMEOUT_S
     # Record the per-tick topics at their publishers (and, in lockstep, set every node's clock
     # from the plant's /clock in the process) instead of through DDS subscriptions: the same
-    # bag for ~45 % less work per tick. Off: the recorder also hears publishers outside this
-    # process (a test or a tool injecting messages on the graph's topics).
+    # bag for ~25 % less work per tick. A topic that also has a publisher outside the process
+    # at the start stays on its subscription; off: every topic does.
     record_at_publishers: bool = True
 
 
