@@ -12,7 +12,8 @@ Every figure is a median over repeated runs after a warm-up that is not counted:
 - realtime at 1 kHz in one process (share of plant ticks within half a period of their slot) and
   the latency from a plant state's stamp to the command computed from it arriving at the plant,
   in one process and across processes (the node executables, as `esd launch` starts them),
-  from the controller's and the plant's command traces (their ``latency_trace`` parameter);
+  from the controller's and the plant's command traces (their ``latency_trace`` parameter),
+  beside a bare Python 1 kHz loop's punctuality on the same machine (the ceiling of any node);
 - `esd verify` throughput on a 30 s lockstep bag.
 
 A section that cannot run (a missing feature, an error) reports its figures as ``None`` and says
