@@ -10,9 +10,17 @@ from pathlib import Path
 os.environ['ROS_DOMAIN_ID'] = os.environ.get('ESD_TEST_DOMAIN_ID', str(1 + os.getpid() % 100))
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 
+from hypothesis import settings  # noqa: E402
 import pytest  # noqa: E402
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
+
+# The property tests draw the same examples on every run (seeded from each test), so the gate
+# never fails on an input no earlier run tried. Run HYPOTHESIS_PROFILE=explore to search new
+# inputs; what it finds belongs in an @example (see test_cbf_filter.py, test_qp_exact.py).
+settings.register_profile('gate', derandomize=True, database=None)
+settings.register_profile('explore', derandomize=False)
+settings.load_profile(os.environ.get('HYPOTHESIS_PROFILE', 'gate'))
 
 
 class GraphRuns:

@@ -9,7 +9,7 @@ random barrier problems rarely have more than one row active at the optimum), de
 
 import math
 
-from hypothesis import assume, given, settings
+from hypothesis import assume, example, given, settings
 from hypothesis import strategies as st
 import numpy as np
 import pytest
@@ -180,6 +180,9 @@ def test_zero_normal_rows():
 @settings(max_examples=EXAMPLES, deadline=None)
 @given(normal=normals, gap=st.floats(1e-6, 1e-2), extra=st.integers(0, 5),
        seed=st.integers(0, 2**32 - 1), desired=st.tuples(*[speed_component] * 3))
+# Found by hypothesis: a subnormal normal component gave a Farkas weight of -1e-311.
+@example(normal=(-1.0, 0.03125, 2.225073858507e-311), gap=0.0078125, extra=5, seed=5,
+         desired=(0.0, 0.0, 0.0))
 def test_infeasible_sets_are_never_solved(normal, gap, extra, seed, desired):
     # g . v >= b and -g . v >= -b + gap: empty. Random extra rows around it.
     rng = np.random.default_rng(seed)

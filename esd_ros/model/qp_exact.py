@@ -499,6 +499,8 @@ def _infeasible(
         QpStatus.INFEASIBLE,
         None,
         (rows[added], *(rows[k] for k in active)),
-        (1.0, *(-coefficient for coefficient in coefficients)),
+        # An r_j > 0 arrives here only when its dual step overflowed (a subnormal r_j, ~1e-311
+        # with a hypothesis-made subnormal normal): it is zero to every tolerance, weight 0.
+        (1.0, *(max(0.0, -coefficient) for coefficient in coefficients)),
         iterations,
     )

@@ -517,9 +517,12 @@ class FixedRateTimer:
             self._next_on_grid = False
             self._ticks_to_check = 0
             on_timer = self._on_timer
+            rcl_timer: list = []
 
             def callback() -> None:
-                on_timer()
+                # A queued event of a timer stopped since (cancelled, not destroyed) is dropped.
+                if rcl_timer and self._timer is rcl_timer[0]:
+                    on_timer()
 
             # rclpy inspects a timer callback's signature on every call (for a TimerInfo
             # argument): ~17 us for a bound method, ~2 us for a function that carries it.
@@ -527,12 +530,15 @@ class FixedRateTimer:
             self._timer = self._node.create_timer(
                 self.period_ns / NANOSECONDS_PER_SECOND, callback
             )
+            rcl_timer.append(self._timer)
 
     def stop(self) -> None:
-        """Stop ticking (idempotent)."""
+        """Stop ticking (idempotent); the rclpy timer is cancelled, and destroyed with the node."""
         if self._timer is not None:
+            # Not destroyed here: stop() runs inside the timer's own callback (the plant's last
+            # tick), and the EventsExecutor may still dispatch an event of a destroyed timer
+            # (a crash seen once in CI). A later start() creates a new one.
             self._timer.cancel()
-            self._node.destroy_timer(self._timer)
             self._timer = None
 
     def _on_timer(self) -> None:

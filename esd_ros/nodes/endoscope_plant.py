@@ -263,6 +263,8 @@ class EndoscopePlantNode(Node):
 
     def on_startup_poll(self) -> None:
         """Autostart: begin once the control loop has been connected for the settle time."""
+        if self.started:
+            return  # an event of the cancelled poll timer still in the queue
         missing = self.missing_connections()
         if missing:
             self._connected_polls = 0
@@ -273,8 +275,10 @@ class EndoscopePlantNode(Node):
         # the matching time, so that nothing of the first ticks is lost.
         self._connected_polls += 1
         if self._connected_polls * AUTOSTART_POLL_S >= AUTOSTART_SETTLE_S:
-            self.destroy_timer(self._startup_timer)
-            self._startup_timer = None
+            # Cancelled, not destroyed, from inside its own callback: the EventsExecutor may
+            # still dispatch an event of it, and one of a destroyed timer crashed the process
+            # ("Unable to convert call argument '0'", seen once in CI). The node destroys it.
+            self._startup_timer.cancel()
             self.start()
 
     def start(self) -> None:
