@@ -93,21 +93,19 @@ def _guard(q: Sequence[float], qd: Sequence[float], efforts: Sequence[float],
             and abs(v0) < s0 and abs(v1) < s1 and abs(v2) < s2
             and -b0 <= u0 <= b0 and -b1 <= u1 <= b1 and -b2 <= u2 <= b2):
         return [u0, u1, u2], False
-    guarded = []
-    engaged = False
-    for position, velocity, value, lower, upper, speed, bound in zip(
-        q, qd, efforts, limits.lower, limits.upper, limits.velocity, limits.effort, strict=True
+    kept = []
+    zeroed = False
+    for position, velocity, value, lower, upper, speed in zip(
+        q, qd, efforts, limits.lower, limits.upper, limits.velocity, strict=True
     ):
         outward = (position >= upper and value > 0.0) or (position <= lower and value < 0.0)
         overspeed = abs(velocity) >= speed and value * velocity > 0.0
         if outward or overspeed:
-            value, engaged = 0.0, True
-        elif value > bound:  # a zeroed effort is within its limit
-            value, engaged = bound, True
-        elif value < -bound:
-            value, engaged = -bound, True
-        guarded.append(value)
-    return guarded, engaged
+            value, zeroed = 0.0, True
+        kept.append(value)
+    # A zeroed effort is within its limit: saturating after zeroing changes nothing there.
+    guarded, saturated = _saturate(kept, limits.effort)
+    return guarded, zeroed or saturated
 
 
 def guard_effort(

@@ -94,11 +94,8 @@ class RecorderNode(Node):
             self.message_counts[topic] = 0
             self.received_counts[topic] = 0
             every = self._decimation if topic in decimated else 1
-            record = self._make_recorder(topic, connection, every)
-            self._recorders[topic] = record
-            self._topic_subscriptions[topic] = self.create_subscription(
-                spec.message_class, topic, record, qos, raw=True,
-            )
+            self._recorders[topic] = self._make_recorder(topic, connection, every)
+            self._subscribe(topic)
         self.get_logger().info(f'recording {len(topics)} topics to {self.bag_path}')
 
     def _make_recorder(self, topic: str, connection: object,
@@ -150,11 +147,12 @@ class RecorderNode(Node):
 
         :param topic: a recorded topic.
         """
-        if topic in self._topic_subscriptions or topic not in self._recorders:
-            return
-        spec = self._specs[topic]
+        if topic not in self._topic_subscriptions and topic in self._recorders:
+            self._subscribe(topic)
+
+    def _subscribe(self, topic: str) -> None:
         self._topic_subscriptions[topic] = self.create_subscription(
-            spec.message_class, topic, self._recorders[topic],
+            self._specs[topic].message_class, topic, self._recorders[topic],
             topic_qos(topic, depth=self._queue_depth), raw=True,
         )
 
