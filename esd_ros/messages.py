@@ -170,7 +170,8 @@ class Rejection(enum.Enum):
     LENGTH = 'length'              # wrong array length
     JOINT_NAMES = 'joint_names'    # unknown, missing or repeated joint names
     FRAME = 'frame'                # header.frame_id is not the expected frame
-    STAMP = 'stamp'                # header stamp from the future (beyond the input timeout)
+    STAMP = 'stamp'                # header stamp ahead of the node clock beyond the skew
+    FOREIGN = 'foreign'            # sent while a publisher other than the registry's is matched
 
 
 class InvalidMessageError(ValueError):

@@ -21,7 +21,7 @@ from esd_ros.model.limits import (
 )
 from esd_ros.model.robot import JOINT_NAMES, JointLimits
 from esd_ros.model.scenario import ScenarioError
-from esd_ros.nodes.common import FilterNodeStatus, RunMode
+from esd_ros.nodes.common import FilterNodeStatus, GuardedInput, RunMode
 from esd_ros.nodes.endoscope_plant import EndoscopePlantNode
 from esd_ros.nodes.planner import PlannerNode
 from esd_ros.nodes.safety_filter import SafetyFilterNode
@@ -31,6 +31,16 @@ LOCKSTEP = Parameter('mode', value=RunMode.LOCKSTEP.value)
 SAFE_POSITION = (0.0075, 0.0, 0.032)   # scenario1: 4.5 mm outside the tumor's margin
 SCENARIO1 = Parameter('scenario', value='scenario1')
 LIMITS = JointLimits()
+
+
+@pytest.fixture(autouse=True)
+def _senders_not_checked(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Call the callbacks as DDS would, minus the sender check (no publisher exists here).
+
+    These tests judge message contents; the sender check has its own tests with real
+    publishers (test_failsafe.py).
+    """
+    monkeypatch.setattr(GuardedInput, 'check', lambda self: None)
 
 
 def _capture(publisher) -> list:
@@ -163,8 +173,8 @@ def test_plant_never_applies_a_corrupt_command(context) -> None:
          'absurd'),
     ],
 )
-def test_controller_answers_a_bad_joint_state_with_zero_effort(context, state, reason) -> None:
-    """Publish zero effort for an invalid /joint_states, count it, and keep commanding."""
+def test_controller_answers_a_bad_joint_state_with_a_brake(context, state, reason) -> None:
+    """Brake from the last valid state (at rest: zero) on an invalid /joint_states; go on."""
     controller = VelocityControllerNode(context=context, parameter_overrides=[LOCKSTEP])
     try:
         sent = _capture(controller._command_pub)
@@ -193,8 +203,8 @@ def test_controller_answers_a_bad_joint_state_with_zero_effort(context, state, r
         (_twist(1000, (1e-3, 0.0, 0.0), frame='tip_link'), 'frame'),
     ],
 )
-def test_controller_answers_a_bad_safe_twist_with_zero_effort(context, twist, reason) -> None:
-    """Publish zero effort for an invalid /safe_twist and count it."""
+def test_controller_answers_a_bad_safe_twist_with_a_brake(context, twist, reason) -> None:
+    """Brake actively (track zero velocity: -kd q' here) on an invalid /safe_twist; count it."""
     controller = VelocityControllerNode(context=context, parameter_overrides=[LOCKSTEP])
     try:
         sent = _capture(controller._command_pub)
@@ -203,7 +213,11 @@ def test_controller_answers_a_bad_safe_twist_with_zero_effort(context, twist, re
         state.header.stamp.nanosec = 1000
         controller.on_joint_states(state)
         controller.on_safe_twist(twist)
-        assert [list(msg.data) for msg in sent] == [[0.0, 0.0, 0.0]]
+        assert len(sent) == 1
+        # d1 moves the tip along base z (J = identity in that column): u = -kd J+ J q' = -kd q'
+        assert list(sent[0].data) == pytest.approx([-controller.kd[0] * 1e-3, 0.0, 0.0],
+                                                   abs=1e-15)
+        assert sent[0].data[0] < 0.0   # not zero: zero effort would let the joint coast
         assert controller._rejections.counts == {f'rejected_safe_twist_{reason}': 1}
     finally:
         controller.destroy_node()

@@ -73,8 +73,8 @@ def test_gains_change_at_runtime(context) -> None:
         assert safety_filter.alpha == 1.25
         assert _set(planner, 'kp', 3.5).successful
         assert planner.cut_planner.kp == 3.5
-        assert _set(controller, 'kd', [0.1, 2e-5, 1e-5]).successful
-        assert list(controller.kd) == [0.1, 2e-5, 1e-5]
+        assert _set(controller, 'kd', [0.3, 6e-5, 2e-5]).successful
+        assert list(controller.kd) == [0.3, 6e-5, 2e-5]
         assert _set(planner, 'diagnostics_period', 0.25).successful
         assert planner._diagnostics._period_ns == 250_000_000
         assert not _set(planner, 'diagnostics_period', 0.0).successful

@@ -1,10 +1,13 @@
 """
-Fail-closed watchdogs (realtime): a stopped input gives the safe output within the timeout.
+Fail-safe watchdogs (realtime), with the nodes' own defaults: a stopped input brakes the robot.
 
-Each test runs one node in realtime mode on its own timer, feeds it from a publisher node at the
-same rate, stops one publisher and checks, on the node clock (header stamps, or receive times
-for /joint_command), that the output is zero from ``input_timeout`` (plus at most two periods)
-after the last message on, and stays zero. Polls with deadlines; no fixed sleeps.
+Each test runs one node in realtime mode on its own timer with its default rate, input timeout
+and command hold (the values safety depends on: a test must fail if one of them grows), feeds
+it from a publisher node named as the registry's publisher of that topic (anyone else is
+refused), stops one publisher and checks, on the node clock (header stamps, or receive times for
+/joint_command), that the output is the safe one from the timeout (plus at most two periods)
+after the last message on, and stays so. Fail safe means stopped: the controller tracks zero
+velocity, the plant brakes on its own. Polls with deadlines; no fixed sleeps.
 """
 
 from __future__ import annotations
@@ -34,36 +37,49 @@ from esd_ros.topics import (
     JOINT_COMMAND,
     JOINT_STATES,
     SAFE_TWIST,
+    TOPICS,
     topic_qos,
 )
 
-RATE_HZ = 200.0
-PERIOD_NS = 5_000_000
-TIMEOUT_S = 0.05
+# The defaults pinned here (the nodes are not told them): 1 kHz, a 50 ms input timeout, a 2 ms
+# command hold.
+RATE_HZ = 1000.0
+PERIOD_NS = 1_000_000
 TIMEOUT_NS = 50_000_000
+COMMAND_HOLD_NS = 2_000_000
 DEADLINE_S = 20.0
 SAFE_POSITION = (0.0075, 0.0, 0.032)   # scenario1: 4.5 mm outside the margin
 AWAY = (1e-3, 0.0, 0.0)                # moving away from the tumor: the filter passes it
-REALTIME = [Parameter('rate_hz', value=RATE_HZ), Parameter('input_timeout', value=TIMEOUT_S)]
+REALTIME: list[Parameter] = []         # realtime is every node's default mode
 STALL_GAP_NS = 1.5 * PERIOD_NS
+# How late the safe output may start after the timeout: a few 1 kHz ticks on a shared machine.
+# Small against the timeout itself, so a default grown to 0.5 s fails these tests.
+ALLOWANCE_NS = 10_000_000
+# A joint state in motion along d1 (the insertion axis is base z): 1 mm/s.
+MOVING_POSITION = [0.003, 0.0, 0.0]
+MOVING_VELOCITY = [1e-3, 0.0, 0.0]
+MOVING_TIP_VELOCITY = (0.0, 0.0, 1e-3)
 PROBE_DEPTH = 1000  # the plant publishes every state of a catch-up burst: keep them all
 
 
 class Source(Node):
     """Publishes one topic at RATE_HZ from a message factory of the node-clock time."""
 
-    def __init__(self, context: Context, name: str, message_type: type, topic: str,
-                 make: Callable[[object, int], None]) -> None:
-        super().__init__(f'source_{name}', context=context)
+    def __init__(self, context: Context, message_type: type, topic: str,
+                 *makers: Callable[[object, int], None]) -> None:
+        # Named as the topic's registry publisher: the subscriber refuses any other sender.
+        super().__init__(TOPICS[topic].publisher, context=context)
         self._publisher = self.create_publisher(message_type, topic, topic_qos(topic))
         self._msg = message_type()
-        self._make = make
+        self._makers = makers
+        self._ticks = 0
         self.last_stamp_ns: int | None = None
         self._timer = self.create_timer(1.0 / RATE_HZ, self._tick)
 
     def _tick(self) -> None:
         now_ns = self.get_clock().now().nanoseconds
-        self._make(self._msg, now_ns)
+        self._makers[self._ticks % len(self._makers)](self._msg, now_ns)
+        self._ticks += 1
         self._publisher.publish(self._msg)
         self.last_stamp_ns = now_ns
 
@@ -129,7 +145,7 @@ def graph():
 
 
 def _assert_fail_closed(probe: Probe, last_input_ns: int, is_zero: Callable[[object], bool],
-                        *, allowance_ns: int = 2 * PERIOD_NS) -> None:
+                        *, allowance_ns: int = ALLOWANCE_NS) -> None:
     """Check: zero within the timeout plus the allowance after the last input, and ever after."""
     expiry = last_input_ns + TIMEOUT_NS
     after = probe.after(expiry + allowance_ns)
@@ -145,13 +161,13 @@ def _assert_fail_closed(probe: Probe, last_input_ns: int, is_zero: Callable[[obj
 
 
 def _pose_source(context: Context) -> Source:
-    return Source(context, 'pose', PoseStamped, EE_POSE,
+    return Source(context, PoseStamped, EE_POSE,
                   lambda msg, now: (fill_pose(msg, now, SAFE_POSITION, (0.0, 0.0, 0.0, 1.0)),
                                     setattr(msg.header, 'frame_id', 'base_link')))
 
 
 def _twist_source(context: Context, topic: str, linear=AWAY) -> Source:
-    return Source(context, topic.strip('/'), TwistStamped, topic,
+    return Source(context, TwistStamped, topic,
                   lambda msg, now: (fill_twist(msg, now, linear),
                                     setattr(msg.header, 'frame_id', 'base_link')))
 
@@ -172,7 +188,7 @@ def test_filter_publishes_zero_velocity_while_an_input_is_stale(graph, stopped: 
     spin_until(lambda: sum(value == AWAY for _, value in probe.samples) >= 10,
                'the filter passes the desired velocity')
     last = sources[stopped].stop()
-    spin_until(lambda: len(probe.after(last + TIMEOUT_NS + 2 * PERIOD_NS)) >= 10,
+    spin_until(lambda: len(probe.after(last + TIMEOUT_NS + ALLOWANCE_NS)) >= 10,
                'ten ticks after the timeout')
     _assert_fail_closed(probe, last, lambda value: value == (0.0, 0.0, 0.0))
     assert node.last_status is FilterNodeStatus.STALE_INPUT
@@ -184,16 +200,17 @@ def test_filter_publishes_zero_velocity_while_an_input_is_stale(graph, stopped: 
 
 
 def test_filter_rejects_a_realtime_input_from_the_future_or_the_wrong_frame(graph) -> None:
-    """Hold zero velocity (INVALID_INPUT) on a pose stamped 1 s ahead or in another frame."""
+    """Hold zero velocity (INVALID_INPUT) on a pose stamped 5 ms ahead or in another frame."""
     context, add, spin_until = graph
     node = add(SafetyFilterNode(context=context, parameter_overrides=[
         Parameter('scenario', value='scenario1'), *REALTIME]))
     add(_twist_source(context, DESIRED_TWIST))
-    add(Source(context, 'pose', PoseStamped, EE_POSE,
-               lambda msg, now: (fill_pose(msg, now + 1_000_000_000, SAFE_POSITION,
+    # 5 ms ahead: more than the 2 ms skew allowed, less than the 50 ms timeout (a stamp up to
+    # the timeout ahead used to be accepted, doubling the watchdog's window).
+    add(Source(context, PoseStamped, EE_POSE,
+               lambda msg, now: (fill_pose(msg, now + 5_000_000, SAFE_POSITION,
                                            (0.0, 0.0, 0.0, 1.0)),
-                                 setattr(msg.header, 'frame_id', 'base_link'))))
-    add(Source(context, 'pose_map', PoseStamped, EE_POSE,
+                                 setattr(msg.header, 'frame_id', 'base_link')),
                lambda msg, now: (fill_pose(msg, now, SAFE_POSITION, (0.0, 0.0, 0.0, 1.0)),
                                  setattr(msg.header, 'frame_id', 'map'))))
     probe = add(Probe(context, TwistStamped, SAFE_TWIST, _linear))
@@ -209,51 +226,82 @@ def _joint_state_source(context: Context) -> Source:
     def make(msg: JointState, now: int) -> None:
         msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(now, 1_000_000_000)
         msg.name = list(JOINT_NAMES)
-        msg.position = [0.003, 0.0, 0.0]
-        msg.velocity = [1e-3, 0.0, 0.0]   # moving: a nonzero damping effort
+        msg.position = MOVING_POSITION
+        msg.velocity = MOVING_VELOCITY
 
-    return Source(context, 'joint_states', JointState, JOINT_STATES, make)
+    return Source(context, JointState, JOINT_STATES, make)
 
 
-@pytest.mark.parametrize('stopped', [SAFE_TWIST, JOINT_STATES])
-def test_controller_publishes_zero_effort_while_an_input_is_stale(graph, stopped: str) -> None:
-    """Command zero effort from input_timeout after /safe_twist or /joint_states stops."""
+def test_controller_brakes_while_the_safe_twist_is_stale(graph) -> None:
+    """Track zero velocity (u = -kd J+ x') from input_timeout after /safe_twist stops."""
     context, add, spin_until = graph
-    add(VelocityControllerNode(context=context, parameter_overrides=REALTIME))
-    sources = {SAFE_TWIST: add(_twist_source(context, SAFE_TWIST, (0.0, 0.0, 0.0))),
-               JOINT_STATES: add(_joint_state_source(context))}
+    controller = add(VelocityControllerNode(context=context, parameter_overrides=REALTIME))
+    # The safe twist equals the joints' motion: while it is fresh the effort is ~0.
+    twist_source = add(_twist_source(context, SAFE_TWIST, MOVING_TIP_VELOCITY))
+    add(_joint_state_source(context))
+    probe = add(Probe(context, Float64MultiArray, JOINT_COMMAND,
+                      lambda msg: tuple(msg.data), stamped=False))
+    spin_until(lambda: sum(abs(value[0]) < 1e-9 for _, value in probe.samples) >= 10,
+               'the controller tracks the safe twist')
+    last = twist_source.stop()
+    spin_until(lambda: len(probe.after(last + TIMEOUT_NS + ALLOWANCE_NS)) >= 10,
+               'ten commands after the timeout')
+    brake = tuple(-gain * velocity for gain, velocity
+                  in zip(controller.kd, MOVING_VELOCITY, strict=True))
+    assert brake[0] < 0.0   # opposing the motion, not zero (zero would let the joint coast)
+
+    def braking(value: tuple[float, ...]) -> bool:
+        return all(abs(got - want) <= 1e-12 for got, want in zip(value, brake, strict=True))
+
+    _assert_fail_closed(probe, last, braking)
+
+
+def test_controller_sends_no_coasting_effort_without_a_joint_state(graph) -> None:
+    """Send nothing once /joint_states stops (the plant brakes on its own), never zero effort."""
+    context, add, spin_until = graph
+    controller = add(VelocityControllerNode(context=context, parameter_overrides=REALTIME))
+    add(_twist_source(context, SAFE_TWIST, (0.0, 0.0, 0.0)))
+    state_source = add(_joint_state_source(context))
     probe = add(Probe(context, Float64MultiArray, JOINT_COMMAND,
                       lambda msg: tuple(msg.data), stamped=False))
     spin_until(lambda: sum(value[0] < 0.0 for _, value in probe.samples) >= 10,
                'the controller damps the motion')
-    last = sources[stopped].stop()
-    spin_until(lambda: len(probe.after(last + TIMEOUT_NS + 2 * PERIOD_NS)) >= 10,
-               'ten ticks after the timeout')
-    # Receive times lag the controller's tick by the transport: one more period of allowance.
-    _assert_fail_closed(probe, last, lambda value: value == (0.0, 0.0, 0.0),
-                        allowance_ns=3 * PERIOD_NS)
+    last = state_source.stop()
+    spin_until(lambda: controller._silent_ticks >= 20, 'twenty ticks without a joint state')
+    late = probe.after(last + TIMEOUT_NS + ALLOWANCE_NS)
+    assert not late, late[:3]
+    assert all(value != (0.0, 0.0, 0.0) for _, value in probe.samples)
 
 
-def test_plant_applies_zero_effort_while_the_command_is_stale(graph) -> None:
-    """Apply zero effort from input_timeout after /joint_command stops, and keep stepping."""
+def test_plant_brakes_on_its_own_when_the_command_stops(graph) -> None:
+    """Brake (-K q', not zero effort) from command_hold after /joint_command stops; stop."""
     context, add, spin_until = graph
     plant = add(EndoscopePlantNode(context=context, parameter_overrides=[
         Parameter('scenario', value='scenario1'), Parameter('wait_for_graph', value=False),
         *REALTIME]))
+    push = 1e-3   # N along d1: the joint accelerates while the command is fresh
 
     def make(msg: Float64MultiArray, now: int) -> None:
-        msg.data = [1e-5, 0.0, 0.0]
+        msg.data = [push, 0.0, 0.0]
 
-    source = add(Source(context, 'command', Float64MultiArray, JOINT_COMMAND, make))
-    probe = add(Probe(context, JointState, JOINT_STATES, lambda msg: tuple(msg.effort)))
-    spin_until(lambda: sum(value[0] == 1e-5 for _, value in probe.samples) >= 10,
+    source = add(Source(context, Float64MultiArray, JOINT_COMMAND, make))
+    probe = add(Probe(context, JointState, JOINT_STATES,
+                      lambda msg: (tuple(msg.effort), tuple(msg.velocity))))
+    spin_until(lambda: sum(value[0][0] == push for _, value in probe.samples) >= 20,
                'the plant applies the command')
     last = source.stop()
-    spin_until(lambda: len(probe.after(last + TIMEOUT_NS + 2 * PERIOD_NS)) >= 10,
-               'ten ticks after the timeout')
-    # A state stamped t_k was integrated with the effort decided at its tick (~t_k).
-    _assert_fail_closed(probe, last, lambda value: value == (0.0, 0.0, 0.0))
-    assert plant._zero_effort_steps >= 10
+    spin_until(lambda: len(probe.after(last + TIMEOUT_NS + 50 * PERIOD_NS)) >= 10,
+               'fifty ticks after the timeout')
+    # The hold ends 2 ms after the last command arrived (its receive time, ~its send time): the
+    # plant brakes from then on, opposing the velocity, not coasting.
+    after = probe.after(last + COMMAND_HOLD_NS + ALLOWANCE_NS)
+    moving = [(effort, velocity) for _, (effort, velocity) in after if velocity[0] > 1e-9]
+    assert moving, 'the joint was still moving when the hold ended'
+    assert all(effort[0] < 0.0 and effort[0] != -push for effort, velocity in moving)
+    peak = max(velocity[0] for _, (_, velocity) in probe.samples)
+    final = probe.samples[-1][1][1][0]
+    assert peak > 0.0 and abs(final) < 1e-3 * peak, (peak, final)
+    assert plant._brake_steps >= 50
     if plant._dropped_periods == 0:   # every period integrated and published, on the grid
         ticks = [when for when, _ in probe.samples]
         gaps = [later - earlier for earlier, later in zip(ticks, ticks[1:], strict=False)]

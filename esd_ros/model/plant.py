@@ -186,6 +186,11 @@ class EndoscopePlant:
         return self._period_ns
 
     @property
+    def true_joint_velocities(self) -> Sequence[float]:
+        """:return: the true q' (no sensor noise): what the drive's own brake acts on."""
+        return self._qd
+
+    @property
     def state(self) -> PlantState:
         """:return: the measured state at the current tick (computed once per tick)."""
         if self._state is None:

@@ -50,11 +50,26 @@ from rclpy.serialization import serialize_message
 from esd_ros.executors import ExecutorKind, make_executor
 from esd_ros.exit_codes import EXIT_BAD_INPUT, EXIT_SAFE
 from esd_ros.messages import InvalidMessageError, Rejection, set_stamp
+from esd_ros.model.bounds import (
+    MAX_DIAGNOSTICS_PERIOD_S,
+    MAX_INPUT_TIMEOUT_S,
+    MAX_RATE_HZ,
+    MIN_DIAGNOSTICS_PERIOD_S,
+    MIN_INPUT_TIMEOUT_S,
+    MIN_RATE_HZ,
+)
 from esd_ros.model.cbf_filter import FilterStatus
 from esd_ros.model.defaults import DEFAULT_RATE_HZ
 from esd_ros.model.scenario import ScenarioError
 from esd_ros.model.timebase import NANOSECONDS_PER_SECOND, period_ns
-from esd_ros.topics import DIAGNOSTICS, publisher_qos
+from esd_ros.model.watchdog import (  # noqa: F401 - InputState, LatestInput re-exported
+    InputState,
+    LatestInput,
+    PublisherGate,
+    PublisherIdentity,
+    future_stamp_reason,
+)
+from esd_ros.topics import DIAGNOSTICS, TOPICS, publisher_qos
 
 RCLError = rclpy_implementation.RCLError
 # Called with (message, serialized bytes) after each publish (the in-process recording).
@@ -62,9 +77,7 @@ PublishTap = Callable[[Any, bytes], None]
 DEFAULT_SCENARIO = 'scenario3'
 DEFAULT_DIAGNOSTICS_PERIOD_S = 1.0
 DEFAULT_INPUT_TIMEOUT_S = 0.05   # s: an input older than this is stale (fail-closed output)
-MAX_INPUT_TIMEOUT_S = 10.0
 MAX_GAIN = 1000.0    # 1/s, upper end of the gain parameter ranges
-MAX_RATE_HZ = 100000.0
 SPIN_TIMEOUT_S = 0.1
 # A tick that starts more than this fraction of a period after its slot is late.
 LATE_TICK_FRACTION = 0.5
@@ -145,6 +158,13 @@ _ARRAY_TYPES = {
     int: ParameterType.PARAMETER_INTEGER_ARRAY,
     str: ParameterType.PARAMETER_STRING_ARRAY,
     bool: ParameterType.PARAMETER_BOOL_ARRAY,
+}
+
+# Parameters rclpy declares itself (so no descriptor of ours marks them read-only) that must not
+# change while a node runs, with the reason given to whoever tries.
+FIXED_AFTER_START = {
+    'use_sim_time': 'is fixed once the node runs: with sim time any /clock publisher would own '
+                    "the node's timers and watchdogs",
 }
 
 # A validator returns None for an acceptable value, else the reason it is rejected.
@@ -270,6 +290,12 @@ class ParameterGuard:
 
     def _on_set(self, parameters: list[Parameter]) -> SetParametersResult:
         for parameter in parameters:
+            if self._active and parameter.name in FIXED_AFTER_START:
+                self.rejected += 1
+                message = (f'{self._node.get_name()}: parameter {parameter.name}: '
+                           f'{FIXED_AFTER_START[parameter.name]}')
+                self._node.get_logger().warning(f'rejected: {message}')
+                return SetParametersResult(successful=False, reason=message)
             validator = self._validators.get(parameter.name)
             reason = validator(parameter.value) if validator is not None else None
             if reason is not None:
@@ -353,28 +379,34 @@ def declare_loop_settings(
         'realtime (fixed-rate timers on the node clock) or lockstep (simulated time, driven '
         'by the topic events of each plant tick)', read_only=True,
     ))
-    guard.validate('rate_hz', in_range(1.0, MAX_RATE_HZ))
+    guard.validate('rate_hz', in_range(MIN_RATE_HZ, MAX_RATE_HZ))
     rate_hz = declare(node, 'rate_hz', DEFAULT_RATE_HZ, rate_description, unit='Hz',
-                      low=1.0, high=MAX_RATE_HZ, read_only=True)
+                      low=MIN_RATE_HZ, high=MAX_RATE_HZ, read_only=True)
     phase = declare(
         node, 'phase', phase,
         'Realtime: where in each period the timer ticks (fraction of the period); the '
         'defaults order one period as plant 0, planner 0.25, filter 0.5, controller 0.75',
         low=0.0, high=0.999, read_only=True,
     )
-    guard.validate('input_timeout', in_range(1e-4, MAX_INPUT_TIMEOUT_S))
+    guard.validate('input_timeout', in_range(MIN_INPUT_TIMEOUT_S, MAX_INPUT_TIMEOUT_S))
     input_timeout = declare(
         node, 'input_timeout', DEFAULT_INPUT_TIMEOUT_S,
         'Realtime watchdog: an input older than this (node clock) gives the safe output '
-        '(zero velocity / zero effort)', unit='s', low=1e-4, high=MAX_INPUT_TIMEOUT_S,
+        '(the brake)', unit='s', low=MIN_INPUT_TIMEOUT_S, high=MAX_INPUT_TIMEOUT_S,
         read_only=True,
     )
     autostart = declare(node, 'autostart', True, autostart_description, read_only=True)
-    guard.validate('diagnostics_period', in_range(0.01, 3600.0))
+    if mode is RunMode.REALTIME and node.get_parameter('use_sim_time').value:
+        # A realtime node's watchdogs judge ages on its clock: on sim time whoever publishes
+        # /clock could freeze them (a stale input would look fresh forever).
+        raise ValueError(f'{node.get_name()}: parameter use_sim_time: must be false in '
+                         'realtime mode (lockstep runs on sim time)')
+    guard.validate('diagnostics_period',
+                   in_range(MIN_DIAGNOSTICS_PERIOD_S, MAX_DIAGNOSTICS_PERIOD_S))
     diagnostics_period = declare(
         node, 'diagnostics_period', DEFAULT_DIAGNOSTICS_PERIOD_S,
         'Minimum time between /diagnostics reports (runtime: from the next report)', unit='s',
-        low=0.01, high=3600.0,
+        low=MIN_DIAGNOSTICS_PERIOD_S, high=MAX_DIAGNOSTICS_PERIOD_S,
     )
     return LoopSettings(
         mode=mode,
@@ -584,69 +616,6 @@ class FixedRateTimer:
         return True
 
 
-class InputState(enum.Enum):
-    FRESH = 'fresh'
-    MISSING = 'missing'    # nothing valid received yet
-    STALE = 'stale'        # older than the input timeout
-    INVALID = 'invalid'    # the latest message was rejected
-
-
-class LatestInput:
-    """The latest valid sample of one input, its stamp and its rejections (a watchdog slot)."""
-
-    __slots__ = ('topic', 'value', 'stamp_ns', 'invalid', 'received')
-
-    def __init__(self, topic: str) -> None:
-        """
-        Create an empty slot.
-
-        :param topic: the input's topic.
-        """
-        self.topic = topic
-        self.value: Any = None
-        self.stamp_ns = 0
-        self.invalid = False
-        self.received = 0
-
-    def set(self, value: Any, stamp_ns: int) -> None:
-        """
-        Hold a valid sample.
-
-        :param value: the unpacked sample.
-        :param stamp_ns: its header stamp, or its receive time on the node clock (ns).
-        """
-        self.value = value
-        self.stamp_ns = stamp_ns
-        self.invalid = False
-        self.received += 1
-
-    def reject(self) -> None:
-        """Drop the held sample: the latest message was invalid."""
-        self.value = None
-        self.invalid = True
-        self.received += 1
-
-    def state(self, now_ns: int, timeout_ns: int) -> InputState:
-        """
-        Judge the held sample.
-
-        :param now_ns: now on the node clock (ns).
-        :param timeout_ns: the largest acceptable age (ns).
-        :return: FRESH, or why the sample must not be used.
-        """
-        if self.value is None:
-            return InputState.INVALID if self.invalid else InputState.MISSING
-        if now_ns - self.stamp_ns > timeout_ns:
-            return InputState.STALE
-        return InputState.FRESH
-
-    def age_ms(self, now_ns: int) -> str:
-        """:return: the held sample's age in ms (or '-' when none is held), for diagnostics."""
-        if self.value is None:
-            return '-'
-        return f'{(now_ns - self.stamp_ns) / 1e6:.1f}'
-
-
 # A message logged from a per-tick path at most this often.
 LOG_THROTTLE_PERIOD_S = 1.0
 
@@ -705,21 +674,77 @@ class RejectionCounter:
             self._node.get_logger().error(f'rejected input, safe output instead: {error}')
 
 
-def check_stamp(stamp_ns: int, now_ns: int, timeout_ns: int, topic: str) -> None:
+def check_stamp(stamp_ns: int, now_ns: int, topic: str) -> None:
     """
-    Reject a stamp from the future (beyond the input timeout): a clock that cannot be trusted.
+    Reject a stamp ahead of the node clock by more than the allowed skew.
 
     :param stamp_ns: the message's header stamp (ns).
     :param now_ns: now on the node clock (ns).
-    :param timeout_ns: the input timeout (ns).
     :param topic: its topic (for the error).
     :raises InvalidMessageError: when the stamp is too far ahead.
     """
-    if stamp_ns - now_ns > timeout_ns:
-        raise InvalidMessageError(
-            topic, Rejection.STAMP,
-            f'header.stamp {stamp_ns} ns is {(stamp_ns - now_ns) / 1e6:.1f} ms in the future'
+    reason = future_stamp_reason(stamp_ns, now_ns)
+    if reason is not None:
+        raise InvalidMessageError(topic, Rejection.STAMP, reason)
+
+
+class GuardedInput:
+    """
+    A subscription whose messages count only when they come from the registry's publisher.
+
+    Call :meth:`check` first thing in the callback's ``try``: it raises the same
+    :class:`InvalidMessageError` a malformed message does, so every node answers a foreign
+    sender exactly as it answers a corrupt message (its safe output, counted in /diagnostics).
+    """
+
+    def __init__(self, node: Node, message_type: type, topic: str,
+                 callback: Callable[[Any], None], qos: Any) -> None:
+        """
+        Subscribe.
+
+        :param node: the subscribing node.
+        :param message_type: the topic's message class.
+        :param topic: the topic (its registry entry names the publisher).
+        :param callback: the node's callback.
+        :param qos: the subscription's QoS.
+        """
+        self.topic = topic
+        self.subscription = node.create_subscription(message_type, topic, callback, qos)
+        resolved = self.subscription.topic_name
+
+        def identities() -> list[PublisherIdentity]:
+            return [PublisherIdentity(info.node_name, info.node_namespace)
+                    for info in node.get_publishers_info_by_topic(resolved)]
+
+        self.gate = PublisherGate(
+            topic, PublisherIdentity(TOPICS[topic].publisher, node.get_namespace()),
+            self.subscription.get_publisher_count, identities,
         )
+
+    def check(self) -> None:
+        """
+        Refuse the message being taken unless the registry's node is the topic's only publisher.
+
+        :raises InvalidMessageError: for a foreign or second publisher.
+        """
+        reason = self.gate.reason()
+        if reason is not None:
+            raise InvalidMessageError(self.topic, Rejection.FOREIGN, reason)
+
+    @property
+    def refused(self) -> int:
+        """:return: messages refused for their sender."""
+        return self.gate.refused
+
+
+def foreign_messages(inputs: Sequence[GuardedInput]) -> int:
+    """
+    Count the messages a node refused for their sender.
+
+    :param inputs: its guarded inputs.
+    :return: the total.
+    """
+    return sum(guarded.refused for guarded in inputs)
 
 
 class CommandTrace:

@@ -12,13 +12,17 @@ Each tick integrates every period that has elapsed on the clock since the previo
 one; after a stall of the process up to MAX_CATCHUP_S of them, each published: the physics
 never falls behind the clock and every state reaches the bag). State stamps are the physics
 times, on the clock's grid. A command acts from the first step after it arrived for at most
-``command_hold`` (2 ms), then the joints coast with zero effort: a damping effort held for many
-periods overshoots (the velocity loop converges at 130-400 1/s), coasting keeps the velocity
-the loop last reached. The watchdog: a command older than ``input_timeout`` (receive time on
-the node clock; /joint_command has no header) is stale (an ERROR on /diagnostics), and a
-rejected one gives zero effort at once. The joints' effort, velocity and position limits are
-enforced in every step (esd_ros/model/limits.py): the actuator saturates, the velocity is
-clipped, the hard stops stop.
+``command_hold`` (2 ms): a damping effort held for many periods would overshoot (the velocity
+loop converges at 130-455 1/s).
+
+Like a robot's drive, the plant has its own fail-safe: whenever it holds no fresh, valid command
+from velocity_controller (none yet, the hold expired, older than ``input_timeout`` by its receive
+time on the node clock, malformed, or sent while another publisher is matched on
+/joint_command), it brakes with :class:`esd_ros.model.brake.JointBrake` (joint damping at the
+default controller gains, scaled to be stable at ``rate_hz``): the joint velocities decay at
+127-455 1/s, so a tip at 2 mm/s stops within ~16 um. Zero effort would be coasting (the joints
+have no friction). The joints' effort, velocity and position limits are enforced in every step
+(esd_ros/model/limits.py): the actuator saturates, the velocity is clipped, the hard stops stop.
 """
 
 from __future__ import annotations
@@ -41,6 +45,8 @@ from esd_ros.messages import (
     read_effort_command,
     set_stamp,
 )
+from esd_ros.model.bounds import MAX_DURATION_S
+from esd_ros.model.brake import JointBrake
 from esd_ros.model.disturbance import Disturbance, disturbance_bound, parse_disturbance
 from esd_ros.model.limits import JointLimitedRobot, saturate_effort
 from esd_ros.model.planner import CutPlanner
@@ -54,6 +60,7 @@ from esd_ros.nodes.common import (
     CountedPublisher,
     DiagnosticsReporter,
     FixedRateTimer,
+    GuardedInput,
     InputState,
     LatestInput,
     ParameterGuard,
@@ -86,10 +93,12 @@ AUTOSTART_SETTLE_S = 0.5  # s the loop must stay connected before the autostart
 # Realtime: the most elapsed periods one tick integrates after a stall (beyond it the physics
 # skips time, counted as dropped periods): bounds the burst the rest of the graph must absorb.
 MAX_CATCHUP_S = 0.1
-ZERO_EFFORT = np.zeros(len(JOINT_NAMES))
 # Realtime: a command acts for at most this long after it arrived (two 1 kHz periods: the
-# controller's next command is due after one).
+# controller's next command is due after one). The upper bound keeps a stale command from
+# acting longer than a few periods: the stopping bound of docs/safety.md counts it as coasting.
 DEFAULT_COMMAND_HOLD_S = 0.002
+MIN_COMMAND_HOLD_S = 1e-4
+MAX_COMMAND_HOLD_S = 0.01
 
 
 class EndoscopePlantNode(Node):
@@ -112,14 +121,14 @@ class EndoscopePlantNode(Node):
         duration = declare(
             self, 'duration', 0.0,
             'Run length; 0 = lockstep: the scenario duration (default: path time + 2 s), '
-            'realtime: until stopped', unit='s', low=0.0, high=1e6, read_only=True,
+            'realtime: until stopped', unit='s', low=0.0, high=MAX_DURATION_S, read_only=True,
         )
-        guard.validate('command_hold', in_range(1e-4, 1.0))
+        guard.validate('command_hold', in_range(MIN_COMMAND_HOLD_S, MAX_COMMAND_HOLD_S))
         command_hold = declare(
             self, 'command_hold', DEFAULT_COMMAND_HOLD_S,
             'Realtime: longest a command acts after it arrived (set it above the controller '
-            'period); then zero effort until the next one', unit='s', low=1e-4, high=1.0,
-            read_only=True,
+            'period); then the plant brakes until the next one', unit='s',
+            low=MIN_COMMAND_HOLD_S, high=MAX_COMMAND_HOLD_S, read_only=True,
         )
         self._hold_ns = round(command_hold * NANOSECONDS_PER_SECOND)
         self._wait_for_recorder = declare(
@@ -170,9 +179,11 @@ class EndoscopePlantNode(Node):
             pub.topic: pub for pub in (self._clock_pub, self._joint_pub, self._twist_pub,
                                        self._pose_pub, self._diagnostics.publisher)
         }
-        self.create_subscription(
-            Float64MultiArray, JOINT_COMMAND, self.on_joint_command, topic_qos(JOINT_COMMAND)
+        self._command_input = GuardedInput(
+            self, Float64MultiArray, JOINT_COMMAND, self.on_joint_command,
+            topic_qos(JOINT_COMMAND),
         )
+        self.brake = JointBrake.for_rate(self.settings.rate_hz, self._limits)
 
         self._clock_msg = ClockMsg()
         self._joint_msg = JointState()
@@ -185,7 +196,7 @@ class EndoscopePlantNode(Node):
         self._trace = open_command_trace(self)
         self._received: tuple[tuple[int, np.ndarray | None], ...] = ((0, None), (0, None))
         self._rejections = RejectionCounter(self)
-        self._zero_effort_steps = 0
+        self._brake_steps = 0
         self._saturated_commands = 0
         self.started = False
         self.finished = False
@@ -302,9 +313,10 @@ class EndoscopePlantNode(Node):
             self._trace.received(msg.data, self.get_clock().now().nanoseconds)
         lockstep = self.mode is RunMode.LOCKSTEP
         try:
+            self._command_input.check()
             effort = read_effort_command(msg, self._limits.effort, JOINT_COMMAND)
         except InvalidMessageError as err:
-            # A corrupt command is never applied: the joints get zero effort instead.
+            # A corrupt or foreign command is never applied: the plant brakes instead.
             self._rejections.count(err)
             self._command.reject()
         else:
@@ -323,10 +335,7 @@ class EndoscopePlantNode(Node):
             self.finished = True  # the final tick's command has been received: nothing is lost
             return
         command = self._command.value
-        if command is None:
-            self._zero_effort_steps += 1
-            command = ZERO_EFFORT
-        self.plant.step(self._saturated(command))
+        self.plant.step(self._brake_effort() if command is None else self._saturated(command))
         self._publish_state(self.plant.time_ns)
 
     def _effort_at(self, step_ns: int) -> np.ndarray | None:
@@ -335,11 +344,10 @@ class EndoscopePlantNode(Node):
 
         A command acts from the first step that starts after it arrived, for at most
         ``command_hold``: holding a damping effort for many periods would overshoot (the
-        velocity loop converges at 130-400 1/s), coasting with zero effort keeps the velocity
-        the loop last reached.
+        velocity loop converges at 130-455 1/s).
 
         :param step_ns: the step's start on the node clock (ns).
-        :return: the saturated effort, or None for zero.
+        :return: the saturated effort, or None when the plant must brake.
         """
         for received_ns, effort in self._received:
             if received_ns <= step_ns:
@@ -377,10 +385,7 @@ class EndoscopePlantNode(Node):
         for _ in range(due):
             step_ns = self._start_ns + self.plant.tick * self.period_ns
             effort = self._effort_at(step_ns) if fresh else None
-            if effort is None:
-                effort = ZERO_EFFORT  # no command held: the joints coast
-                self._zero_effort_steps += 1
-            self.plant.step(effort)
+            self.plant.step(self._brake_effort() if effort is None else effort)
             self._publish_state(step_ns + self.period_ns)
             if self.final_tick is not None and self.plant.tick >= self.final_tick:
                 self.finished = True
@@ -388,6 +393,11 @@ class EndoscopePlantNode(Node):
                 break
         if self._diagnostics.due(now_ns):
             self._report(now_ns)
+
+    def _brake_effort(self) -> tuple[float, float, float]:
+        """:return: the brake's effort for the next step (no command to apply)."""
+        self._brake_steps += 1
+        return self.brake.effort(self.plant.true_joint_velocities)
 
     def close(self) -> None:
         """Close the latency trace, if any (idempotent)."""
@@ -422,7 +432,8 @@ class EndoscopePlantNode(Node):
             'final_tick': self.final_tick if self.final_tick is not None else '-',
             'commands_received': self._command.received,
             'rejected_commands': self._rejections.total,
-            'zero_effort_steps': self._zero_effort_steps,
+            'brake_ticks': self._brake_steps,
+            'foreign_messages': self._command_input.refused,
             'saturated_commands': self._saturated_commands,
             'limit_events': self._robot.limit_events,
             # Recorded with the bag, so offline verification knows the disturbance bound.
@@ -434,7 +445,7 @@ class EndoscopePlantNode(Node):
             command = self._command.state(now_ns, self.settings.input_timeout_ns)
             if command is not InputState.FRESH and self.plant.tick > 0:
                 level = worst_level(level, DiagnosticStatus.ERROR)
-                message = f'{command.value} /joint_command: zero effort'
+                message = f'{command.value} /joint_command: braking'
             values.update(self._step_timer.monitor.report(now_ns))
             values.update({
                 'physics_rate_hz': self.settings.rate_hz,

@@ -31,6 +31,7 @@ from esd_ros.messages import (
     set_stamp,
     stamp_to_ns,
 )
+from esd_ros.model.bounds import MAX_DURATION_S, alpha_limit, check_alpha
 from esd_ros.model.defaults import DEFAULT_ALPHA
 from esd_ros.model.planner import DEFAULT_KP, CutPlanner
 from esd_ros.model.scenario import load_scenario
@@ -42,6 +43,7 @@ from esd_ros.nodes.common import (
     CountedPublisher,
     DiagnosticsReporter,
     FixedRateTimer,
+    GuardedInput,
     InputState,
     LatestInput,
     ParameterGuard,
@@ -93,21 +95,23 @@ class PlannerNode(Node):
             'Position feedback gain of the desired velocity (runtime: next tick)',
             unit='1/s', low=0.0, high=MAX_GAIN,
         )
-        alpha = declare(
-            self, 'alpha', loaded.alpha if loaded.alpha is not None else DEFAULT_ALPHA,
-            'CBF gain recorded in the effective scenario (/scenario); the filter has its own',
-            unit='1/s', low=1e-6, high=MAX_GAIN, read_only=True,
-        )
-        duration = declare(
-            self, 'duration', loaded.duration if loaded.duration is not None else 0.0,
-            'Run length recorded in /scenario; 0 keeps the default (path time + 2 s)',
-            unit='s', low=0.0, high=1e6, read_only=True,
-        )
         self.settings = declare_loop_settings(
             self, guard, phase=PLANNER_PHASE,
             rate_description='Realtime: rate of the desired velocity (default: the plant rate)',
         )
         self.mode = self.settings.mode
+        rate_hz = self.settings.rate_hz
+        guard.validate('alpha', lambda value: check_alpha(value, rate_hz))
+        alpha = declare(
+            self, 'alpha', loaded.alpha if loaded.alpha is not None else DEFAULT_ALPHA,
+            'CBF gain recorded in the effective scenario (/scenario); the filter has its own',
+            unit='1/s', low=1e-6, high=alpha_limit(rate_hz), read_only=True,
+        )
+        duration = declare(
+            self, 'duration', loaded.duration if loaded.duration is not None else 0.0,
+            'Run length recorded in /scenario; 0 keeps the default (path time + 2 s)',
+            unit='s', low=0.0, high=MAX_DURATION_S, read_only=True,
+        )
         trail_period = declare(
             self, 'trail_period', DEFAULT_TRAIL_PERIOD_S,
             'Period of the tip trail updates on /markers', unit='s', low=0.01, high=60.0,
@@ -136,7 +140,9 @@ class PlannerNode(Node):
                                        self._reference_pub, self._desired_pub,
                                        self._diagnostics.publisher)
         }
-        self.create_subscription(PoseStamped, EE_POSE, self.on_ee_pose, topic_qos(EE_POSE))
+        self._pose_input = GuardedInput(
+            self, PoseStamped, EE_POSE, self.on_ee_pose, topic_qos(EE_POSE)
+        )
 
         self._reference_msg = PointStamped()
         self._reference_msg.header.frame_id = BASE_FRAME
@@ -185,9 +191,9 @@ class PlannerNode(Node):
         stamp_ns = stamp_to_ns(msg.header.stamp)
         lockstep = self.mode is RunMode.LOCKSTEP
         try:
+            self._pose_input.check()
             if not lockstep:
-                check_stamp(stamp_ns, self.get_clock().now().nanoseconds,
-                            self.settings.input_timeout_ns, EE_POSE)
+                check_stamp(stamp_ns, self.get_clock().now().nanoseconds, EE_POSE)
             position = read_pose_position(msg, EE_POSE, BASE_FRAME)
         except InvalidMessageError as err:
             # A corrupt pose must not become a motion: no motion until a valid one arrives.
@@ -255,6 +261,8 @@ class PlannerNode(Node):
             'path_total_s': f'{self.cut_planner.path.total_time:.3f}',
             'poses_received': self._pose.received,
             'poses_rejected': self._rejections.total,
+            'rejected_inputs': self._rejections.total,
+            'foreign_messages': self._pose_input.refused,
             'trail_points': self._markers.trail_length,
         }
         if self._timer is not None:

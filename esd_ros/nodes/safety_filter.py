@@ -31,6 +31,7 @@ from esd_ros.messages import (
     read_twist_linear,
     stamp_to_ns,
 )
+from esd_ros.model.bounds import alpha_limit, check_alpha
 from esd_ros.model.cbf_filter import DEFAULT_SOLVER, CbfSafetyFilter, SolverKind
 from esd_ros.model.defaults import (
     DEFAULT_ALPHA,
@@ -43,11 +44,11 @@ from esd_ros.nodes.common import (
     DEFAULT_SCENARIO,
     FILTER_PHASE,
     HOLD_STATUSES,
-    MAX_GAIN,
     CountedPublisher,
     DiagnosticsReporter,
     FilterNodeStatus,
     FixedRateTimer,
+    GuardedInput,
     InputState,
     LatestInput,
     LogThrottle,
@@ -57,7 +58,7 @@ from esd_ros.nodes.common import (
     check_stamp,
     declare,
     declare_loop_settings,
-    in_range,
+    foreign_messages,
     realtime_timer,
     run_node,
 )
@@ -85,12 +86,21 @@ class SafetyFilterNode(Node):
             'Scenario file path or bundled name; the safe set is read from it', read_only=True,
         )
         self.scenario = load_scenario(scenario_name)
-        guard.validate('alpha', in_range(1e-6, MAX_GAIN))
+        self.settings = declare_loop_settings(
+            self, guard, phase=FILTER_PHASE,
+            rate_description='Realtime: rate of the QP (default: the plant rate)',
+        )
+        self.mode = self.settings.mode
+        rate_hz = self.settings.rate_hz
+        # Bounded by the velocity loop the controller guarantees at this rate (bounds.py):
+        # above it the loop's lag breaks h >= 0, whatever the QP says.
+        guard.validate('alpha', lambda value: check_alpha(value, rate_hz))
         alpha = declare(
             self, 'alpha',
             self.scenario.alpha if self.scenario.alpha is not None else DEFAULT_ALPHA,
-            "CBF gain: grad h . xs' >= -alpha h (default: the scenario's; runtime: next tick)",
-            unit='1/s', low=1e-6, high=MAX_GAIN,
+            "CBF gain: grad h . xs' >= -alpha h (default: the scenario's; runtime: next tick, "
+            'within the bound the velocity loop allows at the rate)',
+            unit='1/s', low=1e-6, high=alpha_limit(rate_hz),
         )
         velocity_scale = declare(
             self, 'velocity_scale', DEFAULT_VELOCITY_SCALE,
@@ -117,11 +127,6 @@ class SafetyFilterNode(Node):
             'Bounded-disturbance margin: every bound gains |grad h| * delta; 0 = off',
             unit='m/s', low=0.0, high=1.0, read_only=True,
         )
-        self.settings = declare_loop_settings(
-            self, guard, phase=FILTER_PHASE,
-            rate_description='Realtime: rate of the QP (default: the plant rate)',
-        )
-        self.mode = self.settings.mode
         self.safe_set = SafeSet.from_scenario(self.scenario)
         self._activation = ConstraintActivation(self.safe_set)
         self._filter = CbfSafetyFilter(
@@ -144,10 +149,12 @@ class SafetyFilterNode(Node):
             pub.topic: pub for pub in (self._safe_pub, self._barrier_pub,
                                        self._diagnostics.publisher)
         }
-        self.create_subscription(PoseStamped, EE_POSE, self.on_ee_pose, topic_qos(EE_POSE))
-        self.create_subscription(
-            TwistStamped, DESIRED_TWIST, self.on_desired_twist, topic_qos(DESIRED_TWIST)
-        )
+        self._inputs = {
+            EE_POSE: GuardedInput(self, PoseStamped, EE_POSE, self.on_ee_pose,
+                                  topic_qos(EE_POSE)),
+            DESIRED_TWIST: GuardedInput(self, TwistStamped, DESIRED_TWIST,
+                                        self.on_desired_twist, topic_qos(DESIRED_TWIST)),
+        }
 
         self._safe_msg = TwistStamped()
         self._safe_msg.header.frame_id = BASE_FRAME
@@ -205,9 +212,9 @@ class SafetyFilterNode(Node):
     def _take(self, msg: object, stamp_ns: int, slot: LatestInput, read: object,
               topic: str) -> None:
         try:
+            self._inputs[topic].check()
             if self.mode is RunMode.REALTIME:
-                check_stamp(stamp_ns, self.get_clock().now().nanoseconds,
-                            self.settings.input_timeout_ns, topic)
+                check_stamp(stamp_ns, self.get_clock().now().nanoseconds, topic)
             slot.set(read(msg, topic, BASE_FRAME), stamp_ns)
         except InvalidMessageError as err:
             self._rejections.count(err)
@@ -297,6 +304,8 @@ class SafetyFilterNode(Node):
             'solver_fallbacks': self._fallbacks,
             'last_solve_time_us': f'{self._last_solve_time_s * 1e6:.1f}',
             'rejected_inputs': self._rejections.total,
+            'foreign_messages': foreign_messages(tuple(self._inputs.values())),
+            'brake_ticks': holds,
         }
         values.update({f'count_{status.name}': n for status, n in self._status_counts.items()})
         if self._timer is not None:
