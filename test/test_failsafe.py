@@ -381,3 +381,26 @@ def test_a_foreign_publisher_is_held_off_and_h_stays_positive(tmp_path, topic: s
     # The forgery started while the tip was moving: it stopped (the brake), it was not pushed.
     speeds = np.linalg.norm(np.diff(np.array(tips), axis=0), axis=1) * 1000.0   # m/s per tick
     assert speeds[-100:].max() < 1e-5, speeds[-100:].max()
+
+
+@pytest.fixture(scope='module')
+def scenario4_nominal():
+    from esd_ros.model.scenario import load_scenario
+    from esd_ros.model.sim import simulate
+
+    scenario = load_scenario('scenario4')
+    return scenario, simulate(scenario)
+
+
+@pytest.mark.parametrize('stage', ['planner', 'safety_filter', 'velocity_controller'])
+def test_a_stage_stalled_at_any_moment_leaves_h_positive(scenario4_nominal, stage: str) -> None:
+    """The fault sweep (pure loop, the nodes' default timeouts): h >= 0, travel within bound."""
+    from esd_ros.model.faults import FaultStage, fault_sweep
+
+    scenario, nominal = scenario4_nominal
+    outcomes = fault_sweep(scenario, FaultStage(stage), nominal=nominal, every_ticks=97)
+    assert len(outcomes) > 150
+    assert min(outcome.min_h for outcome in outcomes) >= 0.0
+    for outcome in outcomes:
+        assert outcome.travel_m <= outcome.travel_bound_m, outcome
+        assert outcome.stop_s < 0.15, outcome
