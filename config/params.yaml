@@ -22,10 +22,10 @@ planner:
 safety_filter:
   ros__parameters:
     scenario: scenario3         # the filter loads its safe set from the file itself
-    # alpha: 0.4                # 1/s, CBF gain (runtime); default: the scenario's `alpha`
+    # alpha: 0.4                # 1/s, CBF gain (runtime, <= 15.9 at 1 kHz); default: scenario's
     velocity_scale: 0.001       # m/s, unit the QP is solved in (OSQP tolerances relative to it)
     check_tolerance: 1.0e-9     # m/s, largest constraint violation accepted from the solver
-    solver: exact               # exact (closed-form active set, OSQP fallback) or osqp
+    solver: exact               # exact (active set, OSQP fallback), osqp or quadprog
     issf_epsilon: 0.0           # s/m, robust ISSf term |grad h|^2/epsilon (0 = off)
     disturbance_margin: 0.0     # m/s, bounded-disturbance margin |grad h| * delta (0 = off)
     mode: realtime
@@ -36,11 +36,12 @@ safety_filter:
 
 velocity_controller:
   ros__parameters:
-    kd: [0.2, 4.5e-5, 1.2e-5]   # N s/m (d1), N m s/rad (theta2), N m s/rad (theta3) (runtime)
+    # kd: [0.2, 4.5e-5, 1.2e-5] # N s/m, N m s/rad, N m s/rad (runtime; default: these, scaled
+    #                           # down below 455 Hz for stability; bounds.py check_gains)
     mode: realtime
     rate_hz: 1000.0             # Hz, realtime rate of the effort commands
     phase: 0.75
-    input_timeout: 0.05         # s, an older /safe_twist or /joint_states: zero effort
+    input_timeout: 0.05         # s, an older /safe_twist: brake (track zero velocity)
     latency_trace: ''           # CSV of every command sent, with its state's stamp ('' = off)
     diagnostics_period: 1.0     # s
 
@@ -50,7 +51,7 @@ endoscope_plant:
     mode: realtime              # realtime (timer) or lockstep (steps on each command)
     rate_hz: 1000.0             # Hz, integration and publication rate
     phase: 0.0
-    input_timeout: 0.05         # s, an older /joint_command (receive time): zero effort
+    input_timeout: 0.05         # s, an older /joint_command (receive time): the plant brakes
     duration: 0.0               # s; 0 = lockstep: the scenario's, realtime: until stopped
     autostart: true             # start once the loop (and the recorder) is connected
     wait_for_recorder: true     # autostart: also wait for a recorder on the per-tick topics

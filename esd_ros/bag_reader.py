@@ -22,6 +22,14 @@ verification reads by the ten thousand.
 
 Only the bag is trusted: the scenario comes from /scenario, the tip from /ee_pose header stamps
 (not record times), so a bag recorded by anyone with the same topics can be judged.
+
+The bag's own checksums are checked on the way (:class:`Integrity`): each chunk's CRC-32 of its
+uncompressed records, and each file's data-section CRC-32 (every byte from the magic to the
+DataEnd record). A CRC of 0 means "not computed" in MCAP (rosbags writes 0): it is counted as
+not recorded, never as a mismatch. A mismatch, or a complete chunk that does not decompress, is
+an integrity problem, reported with the file and byte offset; the chunk's messages are still
+read when it decompresses (the caller decides what a problem means). The summary section, which
+the walk does not use, is not checked.
 """
 
 from __future__ import annotations
@@ -35,6 +43,7 @@ import os
 from pathlib import Path
 import struct
 from typing import Any, BinaryIO, NamedTuple
+import zlib
 
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
@@ -72,7 +81,9 @@ _DOUBLE_ALIGNMENT = 8
 _RECORD_PREFIX = struct.Struct('<BQ')
 _MESSAGE_PREFIX = struct.Struct('<HIQQ')
 _CHUNK_PREFIX = struct.Struct('<QQQI')   # start time, end time, uncompressed size, crc
+_CHUNK_SIZE_OFFSET = 16                   # of the uncompressed size in a Chunk body
 _U32 = struct.Struct('<I')
+_MAX_TIME_NS = np.iinfo(np.int64).max   # MCAP times are u64; rosbag2's fit an int64
 _U64 = struct.Struct('<Q')
 _OP_MESSAGE = int(Opcode.MESSAGE)
 _OP_CHUNK = int(Opcode.CHUNK)
@@ -131,6 +142,43 @@ class TopicRecords:
 
 
 @dataclass
+class Integrity:
+    """What the bag's own CRCs say, over one pass (every file of the bag)."""
+
+    chunks: int = 0                  # complete chunks read
+    chunks_with_crc: int = 0         # of them, with a CRC recorded (and so checked)
+    data_sections: int = 0           # files whose DataEnd record was read
+    data_sections_with_crc: int = 0  # of them, with a data-section CRC recorded (checked)
+    problems: list[str] = field(default_factory=list)  # mismatches, chunks not decompressing
+
+    @property
+    def intact(self) -> bool:
+        """:return: True when no recorded CRC disagrees and every chunk decompressed."""
+        return not self.problems
+
+    def describe(self) -> str:
+        """:return: one line: what was checked and what was not recorded."""
+        parts = []
+        if self.chunks:
+            if self.chunks_with_crc == self.chunks:
+                parts.append(f'{self.chunks} chunk CRCs checked')
+            elif self.chunks_with_crc == 0:
+                parts.append(f'chunk CRCs not recorded ({self.chunks} chunks)')
+            else:
+                parts.append(f'{self.chunks_with_crc} of {self.chunks} chunk CRCs checked, '
+                             'the others not recorded')
+        if self.data_sections == 0:
+            parts.append('no data-section CRC (no DataEnd record)')
+        elif self.data_sections_with_crc == self.data_sections:
+            parts.append('data-section CRC checked')
+        else:
+            parts.append('data-section CRC not recorded')
+        if self.problems:
+            parts.append(f'{len(self.problems)} problems')
+        return ', '.join(parts)
+
+
+@dataclass
 class BagContents:
     """What one pass over a bag read."""
 
@@ -140,6 +188,7 @@ class BagContents:
     truncated: bool
     truncation: str | None                   # what is missing, when truncated
     reader: BagReader
+    integrity: Integrity = field(default_factory=Integrity)
 
     @property
     def message_counts(self) -> dict[str, int]:
@@ -211,6 +260,7 @@ class BagReader:
         self._typestore = _shared_typestore()
         self._private_typestore = False
         self.truncation: str | None = None
+        self.integrity = Integrity()
 
     @property
     def topics(self) -> dict[str, TopicInfo]:
@@ -269,9 +319,14 @@ class BagReader:
                 add_data(buffer[start:min(end, start + HEAD_BYTES)])
         records = {}
         for name, info in self._topics.items():
+            log_times = np.asarray(times.get(name, ()), dtype=np.uint64)
+            if log_times.size and int(log_times.max()) > _MAX_TIME_NS:
+                raise BagReadError(f'{self.path}: {name}: a record time of '
+                                   f'{int(log_times.max())} ns is out of range: the file is '
+                                   'damaged')
             records[name] = TopicRecords(
                 info=info,
-                log_times_ns=np.asarray(times.get(name, ()), dtype=np.int64),
+                log_times_ns=log_times.astype(np.int64),
                 data=kept.get(name, []),
             )
         return BagContents(
@@ -281,6 +336,7 @@ class BagReader:
             truncated=self.truncated,
             truncation=self.truncation,
             reader=self,
+            integrity=self.integrity,
         )
 
     def has_leading_stamp(self, type_name: str) -> bool:
@@ -354,6 +410,7 @@ class BagReader:
         nobody keeps are never copied.
         """
         self.truncation = None
+        self.integrity = Integrity()
         problems: list[str] = []
         if self.layout is BagLayout.DIRECTORY_WITHOUT_METADATA:
             problems.append(f'no {METADATA_FILE} (the writer did not close the bag)')
@@ -378,12 +435,15 @@ class BagReader:
     ) -> Iterator[tuple[str, int, bytes, int, int]]:
         """Walk one MCAP file; return None when it is complete, else what is missing."""
         size = os.fstat(stream.fileno()).st_size
+        if size == 0:
+            raise BagReadError(f'{file}: empty file (0 bytes): not an MCAP file')
         magic = stream.read(len(MCAP_MAGIC))
         if magic != MCAP_MAGIC[:len(magic)]:
             raise BagReadError(f'{file}: not an MCAP file (bad magic {magic[:8]!r})')
         if len(magic) < len(MCAP_MAGIC):
             return f'{file.name}: cut at byte {len(magic)}, inside the MCAP magic'
         offset = len(MCAP_MAGIC)
+        data_crc = zlib.crc32(magic)
         while True:
             prefix = stream.read(_RECORD_PREFIX.size)
             if not prefix:
@@ -393,6 +453,10 @@ class BagReader:
             opcode, length = _RECORD_PREFIX.unpack(prefix)
             available = size - offset - _RECORD_PREFIX.size
             body = stream.read(min(length, max(available, 0)))
+            if opcode == _OP_DATA_END and len(body) == length:
+                self._check_data_section(file, offset, body, data_crc)
+            else:
+                data_crc = zlib.crc32(body, zlib.crc32(prefix, data_crc))
             if len(body) < length:
                 recovered = 0
                 if opcode == _OP_CHUNK:
@@ -406,9 +470,12 @@ class BagReader:
                     f'{file.name}: cut at byte {offset + _RECORD_PREFIX.size + len(body)}, '
                     f'inside {what} of {length} bytes'
                 )
+            record_offset = offset
             offset += _RECORD_PREFIX.size + length
             if opcode == _OP_CHUNK:
-                yield from self._walk_records(file, _chunk_records(file, body), state)
+                yield from self._walk_records(
+                    file, self._checked_chunk(file, record_offset, body), state
+                )
             elif opcode == _OP_MESSAGE:
                 yield from self._walk_records(
                     file, prefix + body, state
@@ -421,6 +488,48 @@ class BagReader:
                     return f'{file.name}: cut in the closing MCAP magic'
                 return None
             # DataEnd, indexes, statistics, attachments, metadata: nothing to read from them
+
+    def _checked_chunk(self, file: Path, offset: int, body: bytes) -> bytes:
+        """Decompress a complete chunk and check its CRC; b'' when it does not decompress."""
+        integrity = self.integrity
+        integrity.chunks += 1
+        where = f'{file.name}: chunk at byte {offset}'
+        try:
+            records = _chunk_records(file, body)
+        except _CorruptChunkError as err:
+            integrity.problems.append(f'{where}: {err}: its messages are not read')
+            return b''
+        (declared_size,) = _U64.unpack_from(body, _CHUNK_SIZE_OFFSET)
+        if len(records) != declared_size:
+            integrity.problems.append(
+                f'{where}: holds {len(records)} bytes of records, its header says '
+                f'{declared_size}')
+        (recorded,) = _U32.unpack_from(body, _CHUNK_PREFIX.size - _U32.size)
+        if recorded:
+            integrity.chunks_with_crc += 1
+            computed = zlib.crc32(records)
+            if computed != recorded:
+                integrity.problems.append(
+                    f'{where}: CRC mismatch (recorded 0x{recorded:08x}, computed '
+                    f'0x{computed:08x}): its records were altered after writing')
+        return records
+
+    def _check_data_section(self, file: Path, offset: int, body: bytes, computed: int) -> None:
+        """Compare a DataEnd record's CRC with the CRC of every byte before it."""
+        integrity = self.integrity
+        integrity.data_sections += 1
+        if len(body) < _U32.size:
+            integrity.problems.append(f'{file.name}: DataEnd at byte {offset} is malformed')
+            return
+        (recorded,) = _U32.unpack_from(body, 0)
+        if not recorded:
+            return
+        integrity.data_sections_with_crc += 1
+        if recorded != computed:
+            integrity.problems.append(
+                f'{file.name}: data-section CRC mismatch over bytes 0-{offset} (recorded '
+                f'0x{recorded:08x}, computed 0x{computed:08x}): the file was altered after '
+                'writing')
 
     def _walk_records(
         self, file: Path, records: bytes, state: _FileState
@@ -513,16 +622,25 @@ def _split_chunk(body: bytes) -> tuple[str, int, int] | None:
     return compression, start + _U64.size, records_length
 
 
+class _CorruptChunkError(ValueError):
+    """A complete chunk whose records cannot be recovered (its bytes were damaged)."""
+
+
 def _chunk_records(file: Path, body: bytes) -> bytes:
-    """Return the decompressed records of a complete chunk."""
+    """
+    Return the decompressed records of a complete chunk.
+
+    :raises _CorruptChunkError: when the chunk is malformed or does not decompress.
+    :raises BagReadError: for a compression this reader cannot decompress at all.
+    """
     parts = _split_chunk(body)
     if parts is None:
-        raise BagReadError(f'{file}: malformed MCAP chunk record')
+        raise _CorruptChunkError('malformed MCAP chunk record')
     compression, start, length = parts
     data = body[start:start + length]
     if not compression:
         return data
-    (uncompressed_size,) = struct.unpack_from('<Q', body, 16)
+    (uncompressed_size,) = _U64.unpack_from(body, _CHUNK_SIZE_OFFSET)
     try:
         if compression == 'zstd':
             import zstandard
@@ -535,7 +653,7 @@ def _chunk_records(file: Path, body: bytes) -> bytes:
     except ImportError as err:
         raise BagReadError(f'{file}: {compression} chunks need the {err.name} module') from err
     except Exception as err:  # the decompressors raise their own error kinds
-        raise BagReadError(f'{file}: a {compression} chunk does not decompress: {err}') from err
+        raise _CorruptChunkError(f'the {compression} chunk does not decompress: {err}') from err
     raise BagReadError(f'{file}: unsupported MCAP chunk compression {compression!r}')
 
 

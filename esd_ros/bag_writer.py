@@ -4,6 +4,14 @@ Writing rosbag2 MCAP directories (metadata.yaml + .mcap) with rosbags.
 Both rosbags and the `mcap` library read what this writes. The path is checked before the first
 message so an unusable path is a clear error before anything moves.
 
+Integrity: the file is rosbags' byte for byte except for the CRCs, which rosbags leaves at 0
+("not computed"). Each chunk carries the CRC-32 of its uncompressed records and the DataEnd
+record the CRC-32 of the whole data section (magic to DataEnd), as the MCAP specification
+defines them, so a bag altered after it was written is detected (``mcap``'s readers with
+``validate_crcs=True`` check both, :mod:`esd_ros.bag_reader` too). rosbags still lays the chunks
+and their indexes out: it writes each closed chunk into a staging buffer at the file offsets it
+would have had, the chunk CRC is set there, and the buffer goes to the file.
+
 Durability: rosbags keeps a chunk in memory until it reaches 1 MiB and writes the MCAP summary
 and metadata.yaml only at close. Here the pending chunk is also closed and flushed to the OS
 every ``flush_period_s`` (default 0.25 s of wall time) or at ``max_chunk_bytes``, whichever
@@ -14,13 +22,15 @@ the last flushed chunk (see :mod:`esd_ros.bag_reader` for reading such a truncat
 from __future__ import annotations
 
 import enum
+from io import BytesIO
 import os
 from pathlib import Path
 import struct
 import threading
 import time
+from typing import Protocol
+import zlib
 
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosbags.interfaces import (
     Connection,
     Qos,
@@ -46,6 +56,18 @@ _MESSAGE_OPCODE = 0x05
 _MESSAGE_FIELDS_BYTES = _MESSAGE_RECORD.size - 9  # what the record length counts before data
 # rosbags closes a chunk beyond this many uncompressed bytes (its McapWriter.write).
 _ROSBAGS_CHUNK_LIMIT = 2**20
+# MCAP framing (https://mcap.dev/spec): opcode u8 + record length u64 before every record. A
+# Chunk body starts with message start time, end time and uncompressed size (u64 each), then
+# the u32 CRC of the uncompressed records; a DataEnd body is the u32 CRC of the data section.
+_RECORD_PREFIX = struct.Struct('<BQ')
+_CRC = struct.Struct('<I')
+_CHUNK_CRC_OFFSET = _RECORD_PREFIX.size + 3 * 8
+_DATA_END_OPCODE = 0x0F
+# The QoS policies rosbags' metadata names (rclpy's enums use the same member names); any
+# other value is written as the system default, as rosbag2 does.
+_HISTORIES = {name: QosHistory[name] for name in ('KEEP_LAST', 'KEEP_ALL')}
+_RELIABILITIES = {name: QosReliability[name] for name in ('RELIABLE', 'BEST_EFFORT')}
+_DURABILITIES = {name: QosDurability[name] for name in ('TRANSIENT_LOCAL', 'VOLATILE')}
 
 
 class Compression(enum.Enum):
@@ -89,24 +111,22 @@ def check_bag_path(path: Path) -> None:
         raise BagPathError(f'bag path {path}: {nearest} is not a writable directory')
 
 
-def _rosbag_qos(profile: QoSProfile) -> Qos:
-    history = {
-        HistoryPolicy.KEEP_LAST: QosHistory.KEEP_LAST,
-        HistoryPolicy.KEEP_ALL: QosHistory.KEEP_ALL,
-    }.get(profile.history, QosHistory.SYSTEM_DEFAULT)
-    reliability = {
-        ReliabilityPolicy.RELIABLE: QosReliability.RELIABLE,
-        ReliabilityPolicy.BEST_EFFORT: QosReliability.BEST_EFFORT,
-    }.get(profile.reliability, QosReliability.SYSTEM_DEFAULT)
-    durability = {
-        DurabilityPolicy.TRANSIENT_LOCAL: QosDurability.TRANSIENT_LOCAL,
-        DurabilityPolicy.VOLATILE: QosDurability.VOLATILE,
-    }.get(profile.durability, QosDurability.SYSTEM_DEFAULT)
+class QosLike(Protocol):
+    """What the writer reads of a QoS profile (an rclpy QoSProfile; rclpy is not imported)."""
+
+    history: enum.Enum
+    depth: int
+    reliability: enum.Enum
+    durability: enum.Enum
+
+
+def _rosbag_qos(profile: QosLike) -> Qos:
     return Qos(
-        history=history,
+        history=_HISTORIES.get(profile.history.name, QosHistory.SYSTEM_DEFAULT),
         depth=profile.depth,
-        reliability=reliability,
-        durability=durability,
+        reliability=_RELIABILITIES.get(profile.reliability.name,
+                                       QosReliability.SYSTEM_DEFAULT),
+        durability=_DURABILITIES.get(profile.durability.name, QosDurability.SYSTEM_DEFAULT),
         deadline=_INFINITE_DURATION,
         lifespan=_INFINITE_DURATION,
         liveliness=QosLiveliness.AUTOMATIC,
@@ -148,6 +168,12 @@ class BagWriter:
             self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
         self._lock = threading.Lock()
         self._writer.open()
+        storage = self._writer.storage
+        # The data section's CRC runs over every byte before DataEnd: the magic and the header
+        # rosbags has just written, then each chunk as it is written (see _close_chunk).
+        storage.bio.flush()
+        with open(storage.path, 'rb') as stream:
+            self._data_crc = zlib.crc32(stream.read(storage.bio.tell()))
         self._closed = False
         self._flush_period_s = flush_period_s
         self._max_chunk_bytes = max_chunk_bytes
@@ -159,7 +185,7 @@ class BagWriter:
         """:return: the bag directory."""
         return self._path
 
-    def add_topic(self, topic: str, type_name: str, qos: QoSProfile) -> Connection:
+    def add_topic(self, topic: str, type_name: str, qos: QosLike) -> Connection:
         """
         Add a topic to the bag.
 
@@ -217,7 +243,7 @@ class BagWriter:
                                        channel, 0, time_ns, time_ns))
         bio.write(data)
         if bio.tell() > _ROSBAGS_CHUNK_LIMIT:
-            storage.close_chunk()
+            self._close_chunk(storage)
         writer.counts[channel] += 1
         if time_ns < writer.min_timestamp:
             writer.min_timestamp = time_ns
@@ -240,14 +266,81 @@ class BagWriter:
         # rosbags' MCAP storage exposes no flush; closing its pending chunk early is what its own
         # 1 MiB rule does (rosbags is pinned to 0.11.x in setup.py for this).
         if storage.chunk.bio.tell():
-            storage.close_chunk()
+            self._close_chunk(storage)
             storage.bio.flush()
             self.flushes += 1
         self._last_flush = now
 
+    def _close_chunk(self, storage: object) -> None:
+        """Close the pending chunk as rosbags does, with its CRC, and extend the data CRC."""
+        crc = zlib.crc32(storage.chunk.bio.getbuffer())
+        file = storage.bio
+        staging = _StagedFile(file.tell())
+        storage.bio = staging
+        try:
+            storage.close_chunk()
+        finally:
+            storage.bio = file
+        # rosbags writes the Chunk record first, then its MessageIndex records.
+        with staging.buffer.getbuffer() as data:
+            _CRC.pack_into(data, _CHUNK_CRC_OFFSET, crc)
+            self._data_crc = zlib.crc32(data, self._data_crc)
+            file.write(data)
+
     def close(self) -> None:
-        """Write the MCAP summary and metadata.yaml; later writes are ignored."""
+        """Write the MCAP summary (with the data section CRC) and metadata.yaml; idempotent."""
         with self._lock:
-            if not self._closed:
-                self._closed = True
-                self._writer.close()
+            if self._closed:
+                return
+            self._closed = True
+            storage = self._writer.storage
+            if storage.chunk.bio.tell():
+                self._close_chunk(storage)
+            chunks_end = storage.bio.tell()
+            mcap_path = storage.path
+            self._writer.close()
+            _write_data_section_crc(mcap_path, chunks_end, self._data_crc)
+
+
+class _StagedFile:
+    """Takes what rosbags writes for one chunk in memory, at the offsets the file would have."""
+
+    def __init__(self, offset: int) -> None:
+        self._offset = offset
+        self.buffer = BytesIO()
+
+    def tell(self) -> int:
+        """:return: the file offset the next byte would have."""
+        return self._offset + self.buffer.tell()
+
+    def write(self, data: bytes | memoryview) -> int:
+        """
+        Take bytes.
+
+        :param data: what rosbags writes.
+        :return: how many bytes were taken.
+        """
+        return self.buffer.write(data)
+
+
+def _write_data_section_crc(path: Path, offset: int, crc: int) -> None:
+    """
+    Set the CRC of the DataEnd record rosbags wrote (as 0) after the last chunk.
+
+    :param path: the closed .mcap file.
+    :param offset: where the last chunk's records end; ``crc`` covers every byte before it.
+    :param crc: CRC-32 of the file up to ``offset``.
+    :raises ValueError: when no DataEnd record follows (not a file rosbags wrote).
+    """
+    with open(path, 'r+b') as stream:
+        stream.seek(offset)
+        while True:
+            prefix = stream.read(_RECORD_PREFIX.size)
+            if len(prefix) < _RECORD_PREFIX.size:
+                raise ValueError(f'{path}: no MCAP DataEnd record after byte {offset}')
+            opcode, length = _RECORD_PREFIX.unpack(prefix)
+            if opcode == _DATA_END_OPCODE:
+                stream.write(_CRC.pack(crc))
+                return
+            # rosbags' metadata record lies between the chunks and DataEnd.
+            crc = zlib.crc32(prefix + stream.read(length), crc)

@@ -293,10 +293,12 @@ def _filter_case(problems: Sequence[tuple[np.ndarray, ...]], size: int,
     :return: medians and p99 (us), active-set sizes, deviation, disagreements, fallbacks.
     """
     from esd_ros.model.cbf_filter import CbfSafetyFilter, FilterStatus, SolverKind
+    from esd_ros.model.qp_backends import BACKENDS
     from esd_ros.model.qp_exact import min_deviation_velocity
 
+    # Every built-in backend whose package is installed (quadprog is an optional extra).
     filters = {kind: CbfSafetyFilter(size, alpha=FILTER_ALPHA, solver=kind)
-               for kind in SolverKind}
+               for kind in SolverKind if BACKENDS[kind.value]().available}
     kinds = list(filters)
     times = time_calls([filters[kind].filter for kind in kinds], problems, repeats)
     medians, p99 = {}, {}

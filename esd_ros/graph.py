@@ -5,8 +5,9 @@ All five nodes share an explicit rclpy context. The plant starts only when every
 the contract has matched, so the recorder sees tick 0. lockstep: the run ends when the command
 of the final tick has reached the plant. realtime: the nodes' fixed-rate timers (in the causal
 order of their phases, see esd_ros/nodes/common.py) run on wall time, the executor driven by
-spin_once, until the plant has integrated the run duration; then every timer stops. Either way
-the recorder is then drained (until it holds every message the nodes published) and closed.
+spin_once, until the plant has integrated the run duration; then every timer stops, the plant's
+first. Either way (and on Ctrl-C, with a deadline) the recorder is then drained until it holds
+every message the nodes published, the plant's last state included, and closed.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from esd_ros.nodes.planner import PlannerNode
 from esd_ros.nodes.recorder import RecorderNode
 from esd_ros.nodes.safety_filter import SafetyFilterNode
 from esd_ros.nodes.velocity_controller import VelocityControllerNode
-from esd_ros.topics import CLOCK, DIAGNOSTICS, TOPICS
+from esd_ros.topics import CLOCK, DIAGNOSTICS, EE_POSE, TOPICS
 
 SPIN_TIMEOUT_S = 0.05
 DEFAULT_CONNECT_TIMEOUT_S = 15.0
@@ -98,6 +99,11 @@ class GraphRunResult:
     # Recorded at the publishers, yet published from outside the process too (found during the
     # run): the bag lacks those outside messages.
     unrecorded_foreign_topics: tuple[str, ...] = ()
+    # The header stamp of the last state the plant published (/ee_pose), and how many it
+    # published: the bag ends with that state once the recorder is drained.
+    last_state_stamp_ns: int | None = None
+    states_published: int = 0
+    drained: bool = True        # False: the recorder still missed messages at the deadline
 
     @property
     def speed_factor(self) -> float:
@@ -114,6 +120,11 @@ def _record_tap(record: Callable[[bytes], None]) -> PublishTap:
         record(serialized)
 
     return tap
+
+
+def _stamp_ns(msg: Any) -> int:
+    stamp = msg.header.stamp
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
 def _clock_tap(clock_source: TimeSource, record: Callable[[bytes], None] | None) -> PublishTap:
@@ -153,6 +164,7 @@ class InProcessGraph:
         self._unrecorded_foreign: list[str] = []
         self._next_foreign_check = 0.0
         self._stop_requested = False
+        self._last_state_stamp_ns: int | None = None
         try:
             self._create_nodes()
         except BaseException:
@@ -237,9 +249,30 @@ class InProcessGraph:
                 continue
             else:
                 tap = _record_tap(record)
+            if topic == EE_POSE:
+                tap = self._state_witness(tap)
             for sender in senders:
                 sender.set_tap(tap)
             self._tapped[topic] = senders
+
+    def _state_witness(self, then: PublishTap | None = None) -> PublishTap:
+        """
+        Wrap a tap of the plant's /ee_pose so that it also notes the stamp of each state.
+
+        :param then: the tap that records the state (None: only note it).
+        :return: the tap to set.
+        """
+        def tap(msg: Any, serialized: bytes) -> None:
+            self._last_state_stamp_ns = _stamp_ns(msg)
+            if then is not None:
+                then(msg, serialized)
+
+        return tap
+
+    def _witness_plant_states(self) -> None:
+        """Before the run: note the plant's states where /ee_pose is recorded by subscription."""
+        if EE_POSE not in self._tapped:
+            self.plant.publishers_by_topic[EE_POSE].set_tap(self._state_witness())
 
     def _share_sim_clock(self) -> TimeSource | None:
         """
@@ -354,8 +387,10 @@ class InProcessGraph:
                 previous_handlers[signum] = signal.signal(signum, self._on_stop_signal)
         wall_start = time.monotonic()
         wall_end = wall_start
+        drained = True
         try:
             self.wait_until_connected()
+            self._witness_plant_states()
             wall_start = time.monotonic()
             if self.options.mode is RunMode.LOCKSTEP:
                 self._run_lockstep(on_spin)
@@ -367,7 +402,14 @@ class InProcessGraph:
         except KeyboardInterrupt:
             interrupted = True
             wall_end = time.monotonic()
+            # The plant takes no further step (lockstep steps on each command): what it has
+            # published is everything the bag must hold.
+            self.plant.finished = True
             self._stop_timers()
+            try:
+                self._drain()
+            except (GraphError, KeyboardInterrupt):
+                drained = False
         finally:
             self.recorder.close()
             for signum, handler in previous_handlers.items():
@@ -382,6 +424,9 @@ class InProcessGraph:
             loops=self.loop_reports(wall_end - wall_start),
             dropped_periods=self.plant.dropped_periods,
             unrecorded_foreign_topics=tuple(self._unrecorded_foreign),
+            last_state_stamp_ns=self._last_state_stamp_ns,
+            states_published=self.plant.publishers_by_topic[EE_POSE].count,
+            drained=drained,
         )
 
     def _run_lockstep(self, on_spin: Callable[[], None] | None) -> None:
@@ -428,6 +473,7 @@ class InProcessGraph:
         return (self.plant, self.planner, self.safety_filter, self.controller)
 
     def _stop_timers(self) -> None:
+        # In causal order: the plant's first, so nothing moves once the others stop.
         for node in self.timed_nodes:
             node.timer.stop()
 
@@ -469,7 +515,11 @@ class InProcessGraph:
         return counts
 
     def _drain(self) -> None:
-        """Spin until the recorder holds every message the nodes published."""
+        """
+        Spin until the recorder holds every message the nodes published (the plant stopped).
+
+        :raises GraphError: naming the topics still short after the stall timeout.
+        """
         counts = self.recorder.received_counts
         deadline = time.monotonic() + self.options.stall_timeout_s
         while True:

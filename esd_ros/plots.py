@@ -24,10 +24,10 @@ from pathlib import Path
 
 import numpy as np
 
-from esd_ros.bag_reader import BagReadError, iter_messages
+from esd_ros.bag_reader import BagReader, BagReadError
 from esd_ros.model.planner import CutPlanner
 from esd_ros.model.safe_set import SafeSet, activation_mask_over_time
-from esd_ros.model.scenario import Scenario, ScenarioError, parse_scenario
+from esd_ros.model.scenario import Scenario, ScenarioError, parse_recorded_scenario
 from esd_ros.model.sim import effective_alpha
 from esd_ros.topics import DESIRED_TWIST, EE_POSE, EE_TWIST, REFERENCE, SAFE_TWIST, SCENARIO
 from esd_ros.verify import VerificationReport, verify_trajectory
@@ -131,19 +131,25 @@ def read_series(path: Path | str) -> RunSeries:
     """
     Read everything the figures and the sweep table need from one bag.
 
+    A figure of part of a run, or of positions that are not measurements, would pass for
+    evidence: a truncated bag and non-finite or implausible /ee_pose positions are refused
+    (``esd verify`` says what it can of such a bag).
+
     :param path: bag directory.
     :return: the run's signals, its scenario, h on its tip and the verdict.
-    :raises BagReadError: when the bag is unreadable, or has no /scenario or no /ee_pose.
+    :raises BagReadError: when the bag is unreadable, truncated, has no /scenario or no
+        /ee_pose, or positions that cannot be drawn.
     """
     bag = Path(path)
-    if not bag.exists():
-        raise BagReadError(f'{bag}: no such bag')
+    reader = BagReader(bag)
     scenario_text: str | None = None
     stamps: dict[str, list[int]] = {topic: [] for topic in (
         EE_POSE, REFERENCE, DESIRED_TWIST, SAFE_TWIST, EE_TWIST)}
     values: dict[str, list[tuple[float, float, float]]] = {topic: [] for topic in stamps}
     try:
-        for topic, _, message in iter_messages(bag, {SCENARIO, *stamps}):
+        for raw in reader.messages({SCENARIO, *stamps}):
+            topic = raw.topic
+            message = reader.deserialize(raw.data, reader.topics[topic].type_name, topic=topic)
             if topic == SCENARIO:
                 if scenario_text is None:
                     scenario_text = message.data
@@ -155,14 +161,17 @@ def read_series(path: Path | str) -> RunSeries:
                 values[topic].append(_vector(message.point))
             else:
                 values[topic].append(_vector(message.twist.linear))
-    except (AttributeError, KeyError, TypeError) as err:
+    except (AttributeError, KeyError, TypeError, ValueError) as err:
         raise BagReadError(f'{bag}: unexpected message content: {err}') from err
+    if reader.truncated:
+        raise BagReadError(f'{bag}: truncated ({reader.truncation}): a figure would show part '
+                           'of the run (esd verify judges what was read)')
     if scenario_text is None:
         raise BagReadError(f'{bag}: no {SCENARIO} message: the bag does not say what ran')
     if not stamps[EE_POSE]:
         raise BagReadError(f'{bag}: no {EE_POSE} message: no tip path to plot')
     try:
-        scenario = parse_scenario(scenario_text, source=f'{bag}:{SCENARIO}')
+        scenario = parse_recorded_scenario(scenario_text, source=f'{bag}:{SCENARIO}')
     except ScenarioError as err:
         raise BagReadError(str(err)) from err
     t0_ns = min(stamps[EE_POSE])
@@ -170,9 +179,14 @@ def read_series(path: Path | str) -> RunSeries:
               for topic in stamps}
     tip = series[EE_POSE]
     pose_stamps = np.sort(np.asarray(stamps[EE_POSE], dtype=np.int64))
+    report = verify_trajectory(scenario, pose_stamps, tip.values, source=str(bag))
+    check = report.sample_check
+    if check.non_finite or check.implausible:
+        # problems lists non-finite, then implausible positions: the first names the worst.
+        raise BagReadError(f'{bag}: {check.problems[0]}: no tip path to draw (esd verify says '
+                           'UNVERIFIABLE)')
     safe_set = SafeSet.from_scenario(scenario)
     barrier = safe_set.values(tip.values)
-    report = verify_trajectory(scenario, pose_stamps, tip.values, source=str(bag))
     return RunSeries(
         path=bag,
         scenario=scenario,

@@ -4,7 +4,13 @@ Random scenarios for fuzzing and Monte Carlo safety runs (valid by construction)
 A random scenario has one tumor to remove and up to two to preserve beside it, each at a chosen
 gap from the target's margin, marking points on a circle with random unsafe insertions inside
 some margin, a random alpha and a start beside the first marking point. It is validated with the
-same loader as any file, so a generator bug shows up as a ScenarioError, not as a silent case.
+same checks as any file (the schema and :func:`check_feasible`), so a generator bug shows up as a
+ScenarioError, not as a silent case.
+
+The ranges keep every point inside the robot's operating box (|theta2|, |theta3| <= 0.6 rad, i.e.
+|x| <= 9.6 mm and |y| <= ~14 mm at the cut plane): the start is at most CENTER_SPREAD + 3 + 1 + 2
+= 9 mm from the axis in x, a point inside a preserved margin at most 3 + (3 + 2 + 3) + 2.4 =
+13.4 mm in y (and 3 + 2.4 + 2.4 mm in x).
 """
 
 from __future__ import annotations
@@ -15,12 +21,12 @@ from typing import Any
 
 import numpy as np
 
-from esd_ros.model.scenario import Scenario, scenario_from_dict
+from esd_ros.model.scenario import Scenario, check_feasible, scenario_from_dict
 
 CUT_PLANE_Z = 0.032              # m: the plane the bundled scenarios cut in (inside the reach)
-CENTER_SPREAD = 0.004            # m: target centre within +-4 mm of the axis in x and y
-MARGIN_RANGE = (0.0015, 0.004)   # m
-GAP_RANGE = (0.0005, 0.003)      # m between the target's margin and a preserved one
+CENTER_SPREAD = 0.003            # m: target centre within +-3 mm of the axis in x and y
+MARGIN_RANGE = (0.0015, 0.003)   # m
+GAP_RANGE = (0.0005, 0.002)      # m between the target's margin and a preserved one
 COUNT_RANGE = (4, 12)
 CLEARANCE_RANGE = (0.0002, 0.001)  # m
 ALPHA_RANGE = (0.2, 2.0)         # 1/s
@@ -106,7 +112,7 @@ def random_scenario(seed: int) -> GeneratedScenario:
     """
     rng = np.random.default_rng(seed)
     data = random_scenario_dict(rng, name=f'random{seed}')
-    scenario = scenario_from_dict(data, source=f'<random scenario seed {seed}>')
+    scenario = check_feasible(scenario_from_dict(data, source=f'<random scenario seed {seed}>'))
     return GeneratedScenario(
         scenario=scenario,
         seed=seed,

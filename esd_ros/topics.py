@@ -48,6 +48,9 @@ class QosClass(enum.Enum):
     CONTROL = 'control'    # reliable keep-last: state, references and commands
     LATCHED = 'latched'    # reliable transient-local depth 1: late joiners get the last value
     CLOCK = 'clock'        # /clock: reliable publisher, compatible with rclpy's best-effort reader
+    # /parameter_events as rclpy publishes it (qos_profile_parameter_events): reliable volatile
+    # keep-last 1000, so a burst of parameter declarations at startup is not dropped.
+    PARAMETER_EVENTS = 'parameter_events'
 
 
 class Cadence(enum.Enum):
@@ -100,6 +103,7 @@ EE_POSE = '/ee_pose'
 EE_TWIST = '/ee_twist'
 CLOCK = '/clock'
 DIAGNOSTICS = '/diagnostics'
+PARAMETER_EVENTS = '/parameter_events'
 
 TOPICS: dict[str, TopicSpec] = {
     spec.name: spec
@@ -134,7 +138,17 @@ DIAGNOSTICS_SPEC = TopicSpec(
     DIAGNOSTICS, 'diagnostic_msgs/msg/DiagnosticArray', QosClass.CONTROL, '*', (),
     Cadence.PERIODIC,
 )
-RECORDED_TOPICS: tuple[TopicSpec, ...] = (*TOPICS.values(), DIAGNOSTICS_SPEC)
+# Every node's rclpy publishes rcl_interfaces/ParameterEvent here when a parameter is declared
+# or set (`ros2 param set`): recorded, so the verifier knows the alpha in force at each tick.
+PARAMETER_EVENTS_SPEC = TopicSpec(
+    PARAMETER_EVENTS, 'rcl_interfaces/msg/ParameterEvent', QosClass.PARAMETER_EVENTS, '*', (),
+    Cadence.PERIODIC,
+)
+PARAMETER_EVENTS_DEPTH = 1000
+_NODE_WIDE_SPECS = {spec.name: spec for spec in (DIAGNOSTICS_SPEC, PARAMETER_EVENTS_SPEC)}
+RECORDED_TOPICS: tuple[TopicSpec, ...] = (
+    *TOPICS.values(), DIAGNOSTICS_SPEC, PARAMETER_EVENTS_SPEC,
+)
 
 
 def qos_profile(qos_class: QosClass, *, depth: int | None = None) -> QoSProfile:
@@ -145,6 +159,13 @@ def qos_profile(qos_class: QosClass, *, depth: int | None = None) -> QoSProfile:
     :param depth: keep-last depth override (the recorder reads with a deeper queue).
     :return: a new profile.
     """
+    if qos_class is QosClass.PARAMETER_EVENTS:
+        return QoSProfile(
+            history=HistoryPolicy.KEEP_LAST,
+            depth=PARAMETER_EVENTS_DEPTH if depth is None else depth,
+            reliability=ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.VOLATILE,
+        )
     if qos_class is QosClass.LATCHED:
         return QoSProfile(
             history=HistoryPolicy.KEEP_LAST,
@@ -168,7 +189,7 @@ def publisher_qos(name: str, *, depth: int | None = None) -> QoSProfile:
     :param depth: keep-last depth override (default: a deep history, except latched topics).
     :return: its QoS profile for the writer side.
     """
-    spec = DIAGNOSTICS_SPEC if name == DIAGNOSTICS else TOPICS[name]
+    spec = _NODE_WIDE_SPECS.get(name) or TOPICS[name]
     if depth is None and spec.qos_class is not QosClass.LATCHED:
         depth = PUBLISHER_HISTORY_DEPTH
     return qos_profile(spec.qos_class, depth=depth)
@@ -182,7 +203,7 @@ def topic_qos(name: str, *, depth: int | None = None) -> QoSProfile:
     :param depth: keep-last depth override.
     :return: its QoS profile.
     """
-    spec = DIAGNOSTICS_SPEC if name == DIAGNOSTICS else TOPICS[name]
+    spec = _NODE_WIDE_SPECS.get(name) or TOPICS[name]
     return qos_profile(spec.qos_class, depth=depth)
 
 

@@ -9,7 +9,10 @@ config/params.yaml, then the scenario, mode and rate given here. Arguments: ``sc
 Unlike ``esd launch``, ``ros2 launch`` neither waits for the graph to connect before starting the
 plant nor stops the recorder last: in lockstep the plant's autostart waits for every subscription
 (and, with ``wait_for_recorder``, the recorder), and the whole launch ends when the plant exits
-after its last tick; in realtime it runs until Ctrl-C. Verify the bag with ``esd verify DIR``.
+after its last tick; in realtime it runs until Ctrl-C. It does not watch the nodes' liveness
+either (``esd launch`` stops the graph when a node goes quiet, and drains the recorder at the
+stop): a node that hangs here is met only by the watchdogs downstream, which brake. Verify the bag
+with ``esd verify DIR``.
 """
 
 import os

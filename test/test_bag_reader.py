@@ -314,3 +314,79 @@ def test_not_a_bag_is_named(tmp_path: Path) -> None:
         BagReader(tmp_path / 'fake.mcap').read()
     with pytest.raises(BagReadError, match='no such bag'):
         BagReader(tmp_path / 'missing')
+
+
+def _our_bag(path: Path, *, zstd: bool = False, count: int = 3000) -> Path:
+    """Write /ee_pose with the project's BagWriter (CRCs computed), small chunks."""
+    from esd_ros.bag_writer import BagWriter, Compression
+    from esd_ros.topics import EE_POSE, topic_qos
+
+    writer = BagWriter(path, compression=Compression.ZSTD if zstd else Compression.NONE,
+                       max_chunk_bytes=64 * 1024)
+    connection = writer.add_topic(EE_POSE, POSE_TYPE, topic_qos(EE_POSE))
+    for time_ns, message in pose_topic(count)[1]:
+        writer.write(connection, time_ns, TYPESTORE.serialize_cdr(message, POSE_TYPE))
+    writer.close()
+    return path
+
+
+def test_crcs_are_checked_and_zero_crcs_reported_as_not_recorded(tmp_path: Path) -> None:
+    """Check every chunk and the data section of our bags; count rosbags' CRC 0 as absent."""
+    ours = BagReader(_our_bag(tmp_path / 'ours')).read()
+    integrity = ours.integrity
+    assert integrity.chunks >= 2 and integrity.chunks_with_crc == integrity.chunks
+    assert integrity.data_sections == integrity.data_sections_with_crc == 1
+    assert integrity.intact
+    assert integrity.describe() == f'{integrity.chunks} chunk CRCs checked, data-section CRC ' \
+        'checked'
+    theirs = BagReader(write_topics(tmp_path / 'rosbags', {'/ee_pose': pose_topic(3000)})).read()
+    assert theirs.integrity.intact and theirs.integrity.chunks_with_crc == 0
+    assert theirs.integrity.describe().startswith('chunk CRCs not recorded')
+    assert 'data-section CRC not recorded' in theirs.integrity.describe()
+
+
+def test_a_byte_changed_after_writing_is_named(tmp_path: Path) -> None:
+    """Name the chunk (file and offset) whose CRC disagrees, and the data section; read on."""
+    bag = _our_bag(tmp_path / 'bag')
+    mcap = next(bag.glob('*.mcap'))
+    data = bytearray(mcap.read_bytes())
+    payload = TYPESTORE.serialize_cdr(pose_topic(3000)[1][1500][1], POSE_TYPE)
+    position = bytes(data).index(payload) + len(payload) - 1   # the last byte of a position
+    data[position] ^= 0x01
+    mcap.write_bytes(bytes(data))
+    contents = BagReader(bag).read()
+    problems = contents.integrity.problems
+    assert len(problems) == 2, problems
+    chunk_start = bytes(data).rfind(b'\x06', 0, position)
+    assert problems[0].startswith('bag.mcap: chunk at byte ')
+    assert int(problems[0].split('chunk at byte ')[1].split(':')[0]) <= chunk_start
+    assert 'CRC mismatch' in problems[0] and 'altered after writing' in problems[0]
+    assert problems[1].startswith('bag.mcap: data-section CRC mismatch')
+    assert contents.message_counts == {'/ee_pose': 3000}   # still read: the caller decides
+
+
+def test_a_damaged_compressed_chunk_is_a_problem_not_a_crash(tmp_path: Path) -> None:
+    """Skip a complete zstd chunk that no longer decompresses, say which, read the others."""
+    count = 20_000
+    bag = _our_bag(tmp_path / 'bag', zstd=True, count=count)
+    mcap = next(bag.glob('*.mcap'))
+    data = bytearray(mcap.read_bytes())
+    # The second chunk (the first holds the channel definitions): the magic of its zstd frame,
+    # after the compression name and the u64 records length.
+    second = bytes(data).index(b'zstd', bytes(data).index(b'zstd') + 1)
+    frame = second + len(b'zstd') + 8
+    assert data[frame:frame + 4] == b'\x28\xb5\x2f\xfd'
+    data[frame:frame + 4] = bytes(4)
+    mcap.write_bytes(bytes(data))
+    contents = BagReader(bag).read()
+    problems = contents.integrity.problems
+    assert 'does not decompress' in problems[0] and 'its messages are not read' in problems[0]
+    assert problems[1].startswith('bag.mcap: data-section CRC mismatch')
+    assert 0 < contents.message_counts['/ee_pose'] < count
+
+
+def test_an_empty_file_is_named(tmp_path: Path) -> None:
+    """Refuse a 0-byte .mcap with a message that says it is empty."""
+    (tmp_path / 'empty.mcap').write_bytes(b'')
+    with pytest.raises(BagReadError, match='empty.mcap: empty file'):
+        BagReader(tmp_path / 'empty.mcap').read()

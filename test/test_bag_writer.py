@@ -1,18 +1,68 @@
-"""The bag writer's own message records against rosbags' writer, byte for byte."""
+"""The bag writer against rosbags' writer, byte for byte except the CRCs it adds."""
 
 from __future__ import annotations
 
 from pathlib import Path
 import random
+import struct
+import zlib
 
 from mcap.reader import make_reader
+from mcap.stream_reader import CRCValidationError, StreamReader
+import pytest
 from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
+import zstandard
 
 from esd_ros.bag_writer import BAG_FORMAT_VERSION, BagWriter, Compression, _rosbag_qos
 from esd_ros.topics import RECORDED_TOPICS, topic_qos
 
 LONG_PERIOD_S = 3600.0  # no flush by wall time during the test
+# MCAP framing: opcode u8 + length u64; a Chunk body opens with start, end, uncompressed size
+# (u64 each) and the records' CRC (u32), then the compression name and the records' length.
+RECORD_PREFIX = struct.Struct('<BQ')
+CHUNK_OPCODE, DATA_END_OPCODE, FOOTER_OPCODE = 0x06, 0x0F, 0x02
+CHUNK_HEADER = struct.Struct('<QQQI')
+MAGIC_BYTES = 8
+
+
+def _crc_fields(data: bytes) -> list[tuple[int, int, bytes]]:
+    """
+    List the CRC fields of an MCAP file (top-level records).
+
+    :param data: the whole file.
+    :return: (offset of the u32 CRC, opcode, the CRC'd bytes) per Chunk and DataEnd record:
+        a chunk's uncompressed records, the data section before DataEnd.
+    """
+    fields = []
+    offset = MAGIC_BYTES
+    while offset < len(data) - MAGIC_BYTES:
+        opcode, length = RECORD_PREFIX.unpack_from(data, offset)
+        body = offset + RECORD_PREFIX.size
+        if opcode == CHUNK_OPCODE:
+            _, _, size, _ = CHUNK_HEADER.unpack_from(data, body)
+            (name_length,) = struct.unpack_from('<I', data, body + CHUNK_HEADER.size)
+            name_end = body + CHUNK_HEADER.size + 4 + name_length
+            compression = data[body + CHUNK_HEADER.size + 4:name_end].decode()
+            (records_length,) = struct.unpack_from('<Q', data, name_end)
+            records = data[name_end + 8:name_end + 8 + records_length]
+            if compression == 'zstd':
+                records = zstandard.ZstdDecompressor().decompress(records, max_output_size=size)
+            fields.append((body + CHUNK_HEADER.size - 4, opcode, records))
+        elif opcode == DATA_END_OPCODE:
+            fields.append((body, opcode, data[:offset]))
+        if opcode == FOOTER_OPCODE:
+            break
+        offset = body + length
+    return fields
+
+
+def _without_crcs(data: bytes) -> bytes:
+    """:return: the file with every chunk and data-section CRC set to 0 (as rosbags writes)."""
+    cleared = bytearray(data)
+    for offset, _, _ in _crc_fields(data):
+        cleared[offset:offset + 4] = bytes(4)
+    return bytes(cleared)
 
 
 def _messages(count: int, topics: int) -> list[tuple[int, int, bytes]]:
@@ -50,17 +100,44 @@ def _write_both(tmp_path: Path, compression: Compression, count: int) -> tuple[P
     return tmp_path / 'ours' / 'bag', tmp_path / 'rosbags' / 'bag'
 
 
-def test_records_are_the_bytes_rosbags_writes(tmp_path: Path) -> None:
-    """Write the same MCAP file and metadata as rosbags, across several 1 MiB chunks."""
-    ours, reference = _write_both(tmp_path, Compression.NONE, count=600)
-    with (ours / 'bag.mcap').open('rb') as stream:
-        assert len(make_reader(stream).get_summary().chunk_indexes) >= 2  # 1 MiB chunks closed
-    assert (ours / 'bag.mcap').read_bytes() == (reference / 'bag.mcap').read_bytes()
+@pytest.mark.parametrize(('compression', 'count'), [(Compression.NONE, 600),
+                                                    (Compression.ZSTD, 200)])
+def test_records_are_the_bytes_rosbags_writes(tmp_path: Path, compression: Compression,
+                                              count: int) -> None:
+    """Write rosbags' MCAP file and metadata, across several chunks, except for the CRCs."""
+    ours, reference = _write_both(tmp_path, compression, count=count)
+    if compression is Compression.NONE:
+        with (ours / 'bag.mcap').open('rb') as stream:
+            assert len(make_reader(stream).get_summary().chunk_indexes) >= 2  # 1 MiB chunks
+    data = (ours / 'bag.mcap').read_bytes()
+    expected = (reference / 'bag.mcap').read_bytes()
+    assert data != expected   # the CRCs differ: rosbags writes 0
+    assert _without_crcs(data) == expected
     assert (ours / 'metadata.yaml').read_text() == (reference / 'metadata.yaml').read_text()
 
 
-def test_compressed_records_are_the_bytes_rosbags_writes(tmp_path: Path) -> None:
-    """Write the same zstd-compressed MCAP file and metadata as rosbags."""
-    ours, reference = _write_both(tmp_path, Compression.ZSTD, count=200)
-    assert (ours / 'bag.mcap').read_bytes() == (reference / 'bag.mcap').read_bytes()
-    assert (ours / 'metadata.yaml').read_text() == (reference / 'metadata.yaml').read_text()
+@pytest.mark.parametrize('compression', [Compression.NONE, Compression.ZSTD])
+def test_chunk_and_data_section_crcs_are_written(tmp_path: Path,
+                                                 compression: Compression) -> None:
+    """Set each CRC to zlib.crc32 of what it covers; mcap's readers validate them."""
+    ours, _ = _write_both(tmp_path, compression, count=300)
+    path = ours / 'bag.mcap'
+    data = path.read_bytes()
+    fields = _crc_fields(data)
+    assert [opcode for _, opcode, _ in fields].count(CHUNK_OPCODE) >= 2
+    assert fields[-1][1] == DATA_END_OPCODE
+    for offset, _, covered in fields:
+        (crc,) = struct.unpack_from('<I', data, offset)
+        assert crc == zlib.crc32(covered) != 0
+    with path.open('rb') as stream:
+        assert len(list(StreamReader(stream, validate_crcs=True).records)) > 300
+    with path.open('rb') as stream:
+        assert sum(1 for _ in make_reader(stream, validate_crcs=True).iter_messages()) == 300
+    if compression is Compression.NONE:
+        # One flipped byte in the last message of the first chunk: mcap's reader refuses it.
+        offset, _, records = fields[0]
+        damaged = bytearray(data)
+        damaged[data.index(records, offset) + len(records) - 1] ^= 0xFF
+        path.write_bytes(bytes(damaged))
+        with path.open('rb') as stream, pytest.raises(CRCValidationError):
+            list(StreamReader(stream, validate_crcs=True).records)

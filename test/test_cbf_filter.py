@@ -3,8 +3,9 @@ Property-based tests of esd_ros.model.cbf_filter against an independent brute-fo
 
 The reference enumerates every subset of the active constraints, solves the KKT equality system
 of each with numpy and keeps the cheapest candidate that is primal feasible with nonnegative
-multipliers: slow, but exact and sharing no code with the filter. Every property runs both
-solvers (the exact one and OSQP) on the same inputs and also compares them with each other.
+multipliers: slow, but exact and sharing no code with the filter. Every property runs every
+available solver (exact, OSQP, and quadprog when it is installed, as the test extras have it) on
+the same inputs and also compares them with each other.
 """
 
 import itertools
@@ -15,7 +16,7 @@ from hypothesis import strategies as st
 import numpy as np
 import pytest
 
-from esd_ros.model import cbf_filter
+from esd_ros.model import cbf_filter, qp_backends
 from esd_ros.model.cbf_filter import (
     DEFAULT_SOLVER,
     CbfSafetyFilter,
@@ -35,7 +36,8 @@ REFERENCE_TOLERANCE = 1e-12  # m/s, feasibility / multiplier slack inside the re
 RANK_TOLERANCE = 1e-9  # singular value below which a subset counts as dependent
 EXAMPLES = 300
 HOLDS = (FilterStatus.HOLD_INFEASIBLE, FilterStatus.HOLD_CHECK_FAILED)
-SOLVERS = tuple(SolverKind)
+# Every built-in solver that can run here (quadprog is optional).
+SOLVERS = tuple(kind for kind in SolverKind if qp_backends.BACKENDS[kind.value]().available)
 
 # --- independent reference -----------------------------------------------------------------
 
@@ -210,14 +212,17 @@ def test_output_is_safe_and_matches_the_reference(problem, desired, alpha):
             desired, values, gradients, active
         )
         check_against_reference(results[solver], reference, values, gradients, active, alpha)
-    exact, general = results[SolverKind.EXACT], results[SolverKind.OSQP]
-    # The same NOMINAL decision and slack bits; the same velocity to 1e-9 whenever both answer.
-    if FilterStatus.NOMINAL in (exact.status, general.status):
-        assert exact.status is general.status is FilterStatus.NOMINAL
-        assert exact.safe_velocity.tobytes() == general.safe_velocity.tobytes()
-        assert exact.constraint_slack.tobytes() == general.constraint_slack.tobytes()
-    elif exact.status is general.status is FilterStatus.ACTIVE:
-        assert np.max(np.abs(exact.safe_velocity - general.safe_velocity)) <= MATCH_TOLERANCE
+    exact = results[SolverKind.EXACT]
+    for solver in SOLVERS[1:]:
+        general = results[solver]
+        # The same NOMINAL decision and slack bits; the same velocity to 1e-9 whenever both
+        # answer.
+        if FilterStatus.NOMINAL in (exact.status, general.status):
+            assert exact.status is general.status is FilterStatus.NOMINAL
+            assert exact.safe_velocity.tobytes() == general.safe_velocity.tobytes()
+            assert exact.constraint_slack.tobytes() == general.constraint_slack.tobytes()
+        elif exact.status is general.status is FilterStatus.ACTIVE:
+            assert np.max(np.abs(exact.safe_velocity - general.safe_velocity)) <= MATCH_TOLERANCE
 
 
 @settings(max_examples=EXAMPLES, deadline=None)
@@ -495,17 +500,37 @@ def test_filter_recovers_after_invalid_and_infeasible_calls(solver):
 # --- safety nets ---------------------------------------------------------------------------
 
 
+def backend_of(safe_filter, solver):
+    """Return the filter's backend of one solver of its chain."""
+    return dict(safe_filter._chain)[solver]
+
+
+@pytest.mark.parametrize('bad', [(-1.0, 0.0, 0.0), (math.nan, 0.0, 0.0)])
 @pytest.mark.parametrize('solver', SOLVERS)
-def test_failed_check_holds(monkeypatch, solver):
+def test_failed_check_holds(monkeypatch, solver, bad):
+    # Every backend of the chain answers something unsafe (or NaN): each is asked, then hold.
     safe_filter = make_filter(2, 1.0, solver)
-    monkeypatch.setattr(safe_filter, '_solve', lambda *args: np.array([-1.0, 0.0, 0.0]))
+    asked = []
+
+    def answering(kind):
+        def solve(*args):
+            asked.append(kind)
+            return np.array(bad)
+        return solve
+
+    for kind in safe_filter.solver_chain:
+        monkeypatch.setattr(backend_of(safe_filter, kind), 'solve', answering(kind))
     result = safe_filter.filter(*GOOD)
     assert result.status is FilterStatus.HOLD_CHECK_FAILED
     assert np.array_equal(result.safe_velocity, np.zeros(3))
-    monkeypatch.setattr(safe_filter, '_solve', lambda *args: np.array([math.nan, 0.0, 0.0]))
-    result = safe_filter.filter(*GOOD)
-    assert result.status is FilterStatus.HOLD_CHECK_FAILED
-    assert np.array_equal(result.safe_velocity, np.zeros(3))
+    assert asked == list(safe_filter.solver_chain)
+    assert result.solver is safe_filter.solver_chain[-1]
+
+
+def test_default_chain_is_exact_then_osqp():
+    assert make_filter(2, 1.0, SolverKind.EXACT).solver_chain == (SolverKind.EXACT,
+                                                                  SolverKind.OSQP)
+    assert make_filter(2, 1.0, SolverKind.OSQP).solver_chain == (SolverKind.OSQP,)
 
 
 def broken_update(**kwargs):
@@ -514,7 +539,8 @@ def broken_update(**kwargs):
 
 def test_solver_exception_holds(monkeypatch):
     safe_filter = make_filter(2, 1.0, SolverKind.OSQP)
-    monkeypatch.setattr(safe_filter._solver, 'update', broken_update)
+    monkeypatch.setattr(backend_of(safe_filter, SolverKind.OSQP)._solver, 'update',
+                        broken_update)
     result = safe_filter.filter(*GOOD)
     assert result.status is FilterStatus.HOLD_INFEASIBLE
     assert np.array_equal(result.safe_velocity, np.zeros(3))
@@ -522,7 +548,8 @@ def test_solver_exception_holds(monkeypatch):
 
 def test_exact_solver_does_not_need_osqp_but_falls_back_to_it(monkeypatch):
     safe_filter = make_filter(2, 1.0, SolverKind.EXACT)
-    monkeypatch.setattr(safe_filter._solver, 'update', broken_update)
+    monkeypatch.setattr(backend_of(safe_filter, SolverKind.OSQP)._solver, 'update',
+                        broken_update)
     result = safe_filter.filter(*GOOD)
     assert result.status is FilterStatus.ACTIVE
     assert result.solver is SolverKind.EXACT
@@ -536,7 +563,7 @@ def test_exact_solver_does_not_need_osqp_but_falls_back_to_it(monkeypatch):
 
 @pytest.mark.parametrize('status', [QpStatus.FAILED, QpStatus.INFEASIBLE])
 def test_exact_solver_without_answer_falls_back_to_osqp(monkeypatch, status):
-    monkeypatch.setattr(cbf_filter, 'solve_validated',
+    monkeypatch.setattr(qp_backends, 'solve_validated',
                         lambda *args: ExactSolution(status, None, (), (), 1))
     result = make_filter(2, 1.0, SolverKind.EXACT).filter(*GOOD)
     expected = make_filter(2, 1.0, SolverKind.OSQP).filter(*GOOD)
@@ -548,7 +575,7 @@ def test_exact_solver_without_answer_falls_back_to_osqp(monkeypatch, status):
 @pytest.mark.parametrize('bad', [(-1.0, 0.0, 0.0), (math.nan, 0.0, 0.0), (math.inf, 0.0, 0.0)])
 def test_exact_answer_failing_the_check_falls_back_to_osqp(monkeypatch, bad):
     # Defence in depth: a "certified" answer is still checked, and a failure goes to OSQP.
-    monkeypatch.setattr(cbf_filter, 'solve_validated',
+    monkeypatch.setattr(qp_backends, 'solve_validated',
                         lambda *args: ExactSolution(QpStatus.SOLVED, bad, (0,), (1.0,), 1))
     result = make_filter(2, 1.0, SolverKind.EXACT).filter(*GOOD)
     expected = make_filter(2, 1.0, SolverKind.OSQP).filter(*GOOD)
@@ -562,7 +589,8 @@ def test_result_names_the_solver():
     assert safe_filter.solver is DEFAULT_SOLVER is SolverKind.EXACT
     assert safe_filter.filter(np.zeros(3), *GOOD[1:]).solver is None
     assert safe_filter.filter(*GOOD).solver is SolverKind.EXACT
-    assert make_filter(2, 1.0, 'osqp').filter(*GOOD).solver is SolverKind.OSQP
+    for solver in SOLVERS:
+        assert make_filter(2, 1.0, solver.value).filter(*GOOD).solver is solver
 
 
 def test_out_of_range_scaled_bounds_hold_without_a_stale_answer(capfd):
@@ -701,9 +729,12 @@ def test_constructor_validation(kwargs, error):
 def test_solver_names_parse():
     assert SolverKind.parse('exact') is SolverKind.EXACT
     assert SolverKind.parse(SolverKind.OSQP) is SolverKind.OSQP
-    with pytest.raises(ValueError, match='exact, osqp'):
+    assert SolverKind.parse('quadprog') is SolverKind.QUADPROG
+    with pytest.raises(ValueError, match='exact, osqp, quadprog'):
         SolverKind.parse('fast')
     assert CbfSafetyFilter(1, alpha=1.0, solver='osqp').solver is SolverKind.OSQP
+    with pytest.raises(ValueError, match="exact, osqp, quadprog.*'fast'"):
+        CbfSafetyFilter(1, alpha=1.0, solver='fast')
 
 
 # --- robust (ISSf) constraint ------------------------------------------------------------------

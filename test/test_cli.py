@@ -81,8 +81,8 @@ def test_sim_with_overrides_records_the_effective_scenario(
     status = esd_main(['sim', 'scenario2', '--duration', '0.5', '--alpha', '0.7',
                        '--bag', str(bag)])
     out = capsys.readouterr().out
-    assert status == 0
-    assert 'verdict: SAFE' in out
+    assert status == 6
+    assert 'verdict: TASK_NOT_DONE' in out
     assert str(bag) in out
     report = verify_bag(bag)
     assert report.samples == 501
@@ -135,7 +135,7 @@ def test_sim_records_the_disturbance_and_matches_the_pure_sim(
     spec = 'torque=random:2e-5,2e-8,5e-9@5;noise=1e-7,1e-6;seed=3'
     bag = tmp_path / 'disturbed'
     assert esd_main(['sim', 'scenario1', '--duration', '0.5', '--disturbance', spec,
-                     '--bag', str(bag)]) == 0
+                     '--bag', str(bag)]) == 6
     assert 'disturbance (recorded by the plant): torque=random' in capsys.readouterr().out
     report = verify_bag(bag)
     assert report.disturbance == parse_disturbance(spec).to_spec()
@@ -185,5 +185,5 @@ def test_sigkill_leaves_a_bag_that_verifies_as_truncated(
     assert report.samples > 500
     assert report.safe
     capsys.readouterr()
-    assert esd_main(['verify', str(bag)]) == 0
+    assert esd_main(['verify', str(bag)]) == 4
     assert 'TRUNCATED' in capsys.readouterr().out

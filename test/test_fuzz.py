@@ -12,7 +12,7 @@ import pytest
 import yaml
 
 from esd_ros.cli import main as esd_main
-from esd_ros.model.scenario import ScenarioError, scenario_from_dict
+from esd_ros.model.scenario import ScenarioError, check_feasible, scenario_from_dict
 from esd_ros.model.sim import SimConfig, simulate
 from esd_ros.scenario_gen import random_scenario, random_scenario_dict
 from esd_ros.verify import verify_trajectory
@@ -37,7 +37,18 @@ def _set(data: dict, path: tuple, value: object) -> None:
     if value is _DELETE:
         del target[path[-1]]
     else:
-        target[path[-1]] = value
+        target[path[-1]] = value(data) if callable(value) else value
+
+
+def _overlapping_tumor(data: dict) -> list:
+    """Return the tumors with a preserved one at the target's centre inserted as tumors[1]."""
+    overlap = {'name': 'overlap', 'center': list(data['tumors'][0]['center']), 'margin': 0.001,
+               'remove': False}
+    return [data['tumors'][0], overlap, *data['tumors'][1:]]
+
+
+def _at_the_target_centre(data: dict) -> list:
+    return list(data['tumors'][0]['center'])
 
 
 _DELETE = object()
@@ -63,6 +74,23 @@ MUTATIONS = [
     (('depth',), {'tumor': 'nobody', 'radius': 0.01}, 'depth.tumor'),
     (('depth',), {'tumor': 'target', 'radius': 0.0001}, 'depth.radius'),
     (('duration',), -5.0, 'duration'),
+    # beyond the bounds (esd_ros.model.bounds)
+    (('name',), '../escape', 'name'),
+    (('name',), 'ran\x00dom', 'name'),
+    (('speed',), 1e-300, 'speed'),
+    (('speed',), 1e308, 'speed'),
+    (('duration',), 1e300, 'duration'),
+    (('alpha',), 5000.0, 'alpha'),
+    (('tumors', 0, 'marking', 'count'), 10**8, 'tumors[0].marking.count'),
+    (('start',), [0.5, 0.0, 0.032], 'start[0]'),
+    (('tumors', 0, 'marking', 'unsafe'), [{'after': 0, 'point': [0.0, 0.5, 0.032]}],
+     'tumors[0].marking.unsafe[0].point[1]'),
+    # what the robot cannot do (check_feasible)
+    (('tumors',), _overlapping_tumor, 'tumors[1].center'),
+    (('tumors', 0, 'marking', 'clearance'), 0.02, 'tumors[0].marking'),
+    (('tumors', 0, 'marking'), lambda data: {'points': [_at_the_target_centre(data)] * 3},
+     'tumors[0].marking.points[0]'),
+    (('start',), _at_the_target_centre, 'start'),
 ]
 
 
@@ -88,13 +116,14 @@ def test_invalid_scenarios_exit_2_naming_the_field(tmp_path: Path, capsys, seed,
     assert not bag.exists()
 
 
-@pytest.mark.parametrize('seed', range(40))
-def test_generator_always_yields_valid_scenarios(seed: int) -> None:
-    """Produce data the scenario loader accepts, for every seed."""
+@pytest.mark.parametrize('first_seed', range(0, 2000, 200))
+def test_generator_always_yields_valid_scenarios(first_seed: int) -> None:
+    """Produce data the scenario loader accepts, bounds and feasibility included, every seed."""
     import numpy as np
 
-    data = random_scenario_dict(np.random.default_rng(seed))
-    try:
-        scenario_from_dict(data)
-    except ScenarioError as err:  # pragma: no cover - the failure message is the point
-        pytest.fail(f'seed {seed}: {err}')
+    for seed in range(first_seed, first_seed + 200):
+        data = random_scenario_dict(np.random.default_rng(seed))
+        try:
+            check_feasible(scenario_from_dict(data))
+        except ScenarioError as err:  # pragma: no cover - the failure message is the point
+            pytest.fail(f'seed {seed}: {err}')

@@ -72,3 +72,47 @@ def test_plot_of_a_missing_bag_exits_2(tmp_path: Path,
     assert esd_main(['plot', str(tmp_path / 'nothing'), '-o', str(output)]) == 2
     assert 'nothing' in capsys.readouterr().err
     assert not output.exists()
+
+
+def _bad_bags(tmp_path: Path) -> dict[str, tuple[Path, str]]:
+    """Make each kind of bag a figure cannot honestly be drawn from: (path, what stderr says)."""
+    import shutil
+
+    import numpy as np
+    from test_bag_reader import cut_bag, pose_topic, write_topics
+    from test_verify import write_bag
+
+    from esd_ros.model.scenario import load_scenario
+
+    scenario = load_scenario('scenario1').to_yaml()
+    nan = write_bag(tmp_path / 'nan', np.full((50, 3), np.nan), scenario)
+    truncated = tmp_path / 'truncated'
+    shutil.copytree(REFERENCE / 'scenario1', truncated)
+    cut_bag(truncated, 0.3)
+    no_pose = write_bag(tmp_path / 'no-pose', np.zeros((0, 3)), scenario)
+    (tmp_path / 'empty.mcap').write_bytes(b'')
+    (tmp_path / 'garbage.mcap').write_bytes(bytes(range(256)) * 4)
+    no_scenario = write_topics(tmp_path / 'no-scenario', {'/ee_pose': pose_topic(10)})
+    return {
+        'nan': (nan, '50 of 50 /ee_pose samples have non-finite (NaN or inf) positions'),
+        'truncated': (truncated, 'truncated (no metadata.yaml'),
+        'no-pose': (no_pose, 'no /ee_pose message'),
+        'empty': (tmp_path / 'empty.mcap', 'empty file (0 bytes)'),
+        'garbage': (tmp_path / 'garbage.mcap', 'not an MCAP file (bad magic'),
+        'no-scenario': (no_scenario, 'no /scenario message'),
+    }
+
+
+def test_bags_that_cannot_be_drawn_give_one_line_and_exit_2(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """NaN tips, a truncated bag, no /ee_pose, an empty or garbage file: one line, exit 2."""
+    for name, (bag, says) in _bad_bags(tmp_path).items():
+        output = tmp_path / f'{name}.png'
+        capsys.readouterr()
+        assert esd_main(['plot', str(bag), '-o', str(output)]) == 2, name
+        captured = capsys.readouterr()
+        lines = captured.err.splitlines()
+        assert len(lines) == 1 and lines[0].startswith('esd: error: '), (name, captured.err)
+        assert says in lines[0] and str(bag) in lines[0], (name, lines[0])
+        assert 'Traceback' not in captured.err + captured.out
+        assert not output.exists()

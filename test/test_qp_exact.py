@@ -33,6 +33,7 @@ from esd_ros.model.qp_exact import (
 FEASIBILITY_TOLERANCE = 1e-12  # m/s: a SOLVED answer satisfies every row to this (small speeds)
 FARKAS_TOLERANCE = 1e-9  # relative: |sum y_i g_i| of an infeasibility certificate
 SCALE = 1e-3  # m/s, the filter's velocity scale
+REFERENCE_ROUNDING = 1e-14  # m/s: the brute-force reference's error on O(1) hand-made problems
 
 
 def residuals(velocity, bounds, gradients):
@@ -237,8 +238,9 @@ def test_a_row_dropped_on_the_way():
     assert sorted(solution.active_rows) == [0, 1]
     np.testing.assert_allclose(solution.velocity, [0.0, 0.0, -0.3], rtol=0, atol=1e-15)
     np.testing.assert_allclose(sorted(solution.multipliers), [0.4, 1.6], rtol=1e-14)
+    # The reference's lstsq carries its own rounding (1.1e-15 here with OpenBLAS 0.3.31).
     reference = brute_force_qp(desired, -bounds, gradients, np.ones(4, bool), 1.0)
-    assert np.max(np.abs(np.array(solution.velocity) - reference)) <= 1e-15
+    assert np.max(np.abs(np.array(solution.velocity) - reference)) <= REFERENCE_ROUNDING
 
 
 def test_feasible_desired_is_returned_exactly():

@@ -159,8 +159,8 @@ def test_esd_sim_realtime_prints_the_loop_rates(tmp_path: Path,
     status = esd_main(['sim', 'scenario1', '--mode', 'realtime', '--duration', '0.5',
                        '--bag', str(bag)])
     out = capsys.readouterr().out
-    assert status == 0, out
-    assert 'verdict: SAFE' in out
+    assert status == 6, out
+    assert 'verdict: TASK_NOT_DONE' in out
     for name in TIMED_NODES:
         assert f'  {name}: ' in out
     assert verify_bag(bag).samples == 501

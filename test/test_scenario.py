@@ -3,17 +3,23 @@
 import copy
 import math
 from pathlib import Path
+import time
 
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+import numpy as np
 import pytest
 import yaml
 
+from esd_ros.model.bounds import MAX_SCENARIO_FILE_BYTES, MAX_YAML_DEPTH, MAX_YAML_NODES
 from esd_ros.model.scenario import (
     DEFAULT_CLEARANCE,
     DEFAULT_NORMAL,
+    MAX_PROBLEM_CHARS,
+    MAX_REPR_CHARS,
     Scenario,
     ScenarioError,
+    check_feasible,
     load_scenario,
     parse_scenario,
     resolve_scenario_path,
@@ -23,12 +29,13 @@ from esd_ros.model.scenario import (
 REPO_ROOT = Path(__file__).resolve().parent.parent
 BUNDLED = ('scenario1', 'scenario2', 'scenario3', 'scenario4')
 MM = 1e-3
+HOSTILE_DEADLINE_S = 5.0  # s: a refused document is refused within seconds (shared CPUs)
 
 # A valid scenario that every malformed case below is one edit away from.
 BASE_YAML = '''\
 name: base
 description: "a valid scenario"
-start: [0.01, 0.0, 0.03]
+start: [0.0075, 0.0, 0.03]
 speed: 0.002
 duration: 12.0
 alpha: 0.5
@@ -127,6 +134,110 @@ def _marking_on_preserved(data):
     data['tumors'][1]['marking'] = {'count': 4}
 
 
+def _explicit(points):
+    def edit(data):
+        data['tumors'][0]['marking'] = {'points': points}
+
+    return edit
+
+
+def _overlapping_tumors(data):
+    data['tumors'][1]['center'] = [0.0, 0.004, 0.03]   # 4 mm apart, margins 3 + 2 mm
+
+
+def _seventeen_tumors(data):
+    other = data['tumors'][1]
+    data['tumors'] += [{**other, 'name': f'other{index}'} for index in range(16)]
+
+
+def _long_slow_path(data):
+    # ten times round a 4 mm square at 10 um/s: 226 mm, 22,600 s
+    square = [[0.004, 0.0, 0.03], [0.0, 0.004, 0.03], [-0.004, 0.0, 0.03], [0.0, -0.004, 0.03]]
+    data['tumors'][0]['marking'] = {'points': square * 10}
+    data['speed'] = 1e-5
+
+
+# Bounds, strings and what the robot can do (esd_ros.model.bounds; check_feasible).
+BOUNDED = [
+    # names and strings
+    ('name-with-path', text_replaced('name: base', 'name: ../../escape'), 'name'),
+    ('name-with-slash', text_replaced('name: base', 'name: a/b'), 'name'),
+    ('name-with-nul', text_replaced('name: base', 'name: "ba\\0se"'), 'name'),
+    ('name-hidden', text_replaced('name: base', 'name: .base'), 'name'),
+    ('name-option', text_replaced('name: base', 'name: -base'), 'name'),
+    ('name-space', text_replaced('name: base', 'name: "my base"'), 'name'),
+    ('name-too-long', text_replaced('name: base', 'name: ' + 'b' * 65), 'name'),
+    ('tumor-name-bell', text_replaced('name: target', 'name: "tar\\aget"'), 'tumors[0].name'),
+    ('tumor-name-too-long', edited(_set(['tumors', 1, 'name'], 'o' * 65)), 'tumors[1].name'),
+    ('description-nul', text_replaced('description: "a valid scenario"',
+                                      'description: "a\\0b"'), 'description'),
+    ('description-too-long', edited(_set(['description'], 'd' * 1001)), 'description'),
+    # numbers beyond the bounds
+    ('speed-tiny', edited(_set(['speed'], 1e-300)), 'speed'),
+    ('speed-huge', edited(_set(['speed'], 1e308)), 'speed'),
+    ('speed-above-joint-limit', text_replaced('speed: 0.002', 'speed: 0.06'), 'speed'),
+    ('duration-huge', edited(_set(['duration'], 1e300)), 'duration'),
+    ('duration-above-an-hour', text_replaced('duration: 12.0', 'duration: 3601.0'), 'duration'),
+    ('alpha-above-the-loop-bound', text_replaced('alpha: 0.5', 'alpha: 40.0'), 'alpha'),
+    ('alpha-5000', text_replaced('alpha: 0.5', 'alpha: 5000'), 'alpha'),
+    ('count-1e8-int', text_replaced('count: 6', 'count: 100000000'), 'tumors[0].marking.count'),
+    ('count-1e8-float', edited(_set(['tumors', 0, 'marking', 'count'], 1e8)),
+     'tumors[0].marking.count'),
+    ('count-1e8-text', text_replaced('count: 6', 'count: 1e8'), 'tumors[0].marking.count'),
+    ('count-361', text_replaced('count: 6', 'count: 361'), 'tumors[0].marking.count'),
+    ('margin-below-0.1-mm', text_replaced('margin: 0.003', 'margin: 0.00001'),
+     'tumors[0].margin'),
+    ('clearance-half-a-metre', text_replaced('clearance: 0.0005', 'clearance: 0.5'),
+     'tumors[0].marking.clearance'),
+    ('normal-huge', text_replaced('normal: [0.0, 0.0, 1.0]', 'normal: [1.0e+300, 0.0, 1.0]'),
+     'tumors[0].marking.normal'),
+    ('start-half-a-metre-away',
+     text_replaced('start: [0.0075, 0.0, 0.03]', 'start: [0.5, 0, 0.03]'), 'start[0]'),
+    ('center-half-a-metre-away',
+     text_replaced('center: [0.0, 0.0, 0.03]', 'center: [0, 0, 0.53]'), 'tumors[0].center[2]'),
+    ('points-half-a-metre-away',
+     edited(_explicit([[0.5, 0.0, 0.03], [0.0, 0.5, 0.03], [-0.5, 0.0, 0.03]])),
+     'tumors[0].marking.points[0][0]'),
+    ('unsafe-point-half-a-metre-away',
+     text_replaced('point: [0.0, 0.002, 0.03]', 'point: [0.0, 0.502, 0.03]'),
+     'tumors[0].marking.unsafe[0].point[1]'),
+    ('seventeen-tumors', edited(_seventeen_tumors), 'tumors'),
+    ('361-points', edited(_explicit([[0.004, 0.0, 0.03], [0.0, 0.004, 0.03]] * 181)),
+     'tumors[0].marking.points'),
+    ('depth-radius-half-a-metre', text_replaced('radius: 0.0045', 'radius: 0.5'), 'depth.radius'),
+    # what the robot cannot do
+    ('overlapping-tumors', edited(_overlapping_tumors), 'tumors[1].center'),
+    ('start-beyond-the-reach', text_replaced('start: [0.0075, 0.0, 0.03]',
+                                             'start: [0.02, 0.0, 0.03]'), 'start'),
+    ('start-outside-the-operating-box', text_replaced('start: [0.0075, 0.0, 0.03]',
+                                                      'start: [0.0, 0.016, 0.03]'), 'start'),
+    ('auto-points-outside-the-operating-box',
+     text_replaced('clearance: 0.0005', 'clearance: 0.008'), 'tumors[0].marking'),
+    ('explicit-point-outside-the-workspace',
+     edited(_explicit([[0.004, 0.0, 0.03], [0.0, 0.004, 0.03], [0.0, 0.0, 0.095]])),
+     'tumors[0].marking.points[2]'),
+    ('unsafe-point-beyond-the-insertion',
+     text_replaced('point: [0.0, 0.002, 0.03]', 'point: [0.0, 0.0, 0.1]'),
+     'tumors[0].marking.unsafe[0].point'),
+    ('unsafe-point-at-the-centre',
+     text_replaced('point: [0.0, 0.002, 0.03]', 'point: [0.0, 0.0001, 0.03]'),
+     'tumors[0].marking.unsafe[0].point'),
+    ('all-points-at-the-centre', edited(_explicit([[0.0, 0.0, 0.03]] * 3)),
+     'tumors[0].marking.points[0]'),
+    ('all-points-at-one-place', edited(_explicit([[0.004, 0.0, 0.03]] * 4)),
+     'tumors[0].marking'),
+    ('points-on-a-line',
+     edited(_explicit([[0.004, 0.0, 0.03], [-0.004, 0.0, 0.03], [0.0042, 0.0, 0.03]])),
+     'tumors[0].marking'),
+    ('auto-circle-outside-the-shell', text_replaced('radius: 0.0045', 'radius: 0.0032'),
+     'depth.radius'),
+    ('explicit-point-outside-the-shell',
+     edited(_explicit([[0.004, 0.0, 0.03], [0.0, 0.005, 0.03], [-0.004, 0.0, 0.03]])),
+     'depth.radius'),
+    ('path-too-long-for-the-speed', edited(_long_slow_path), 'speed'),
+]
+
+
 # (id, YAML text, expected ScenarioError.field)
 MALFORMED = [
     # missing required fields
@@ -150,14 +261,14 @@ MALFORMED = [
     ('bool-speed', text_replaced('speed: 0.002', 'speed: true'), 'speed'),
     ('bool-count', text_replaced('count: 6', 'count: true'), 'tumors[0].marking.count'),
     ('float-count', text_replaced('count: 6', 'count: 6.0'), 'tumors[0].marking.count'),
-    ('two-element-start', text_replaced('start: [0.01, 0.0, 0.03]', 'start: [0.01, 0.0]'),
+    ('two-element-start', text_replaced('start: [0.0075, 0.0, 0.03]', 'start: [0.01, 0.0]'),
      'start'),
     ('four-element-center',
      text_replaced('center: [0.0, 0.0, 0.03]', 'center: [0.0, 0.0, 0.03, 0.0]'),
      'tumors[0].center'),
-    ('string-start', text_replaced('start: [0.01, 0.0, 0.03]', 'start: "0.01 0 0.03"'),
+    ('string-start', text_replaced('start: [0.0075, 0.0, 0.03]', 'start: "0.01 0 0.03"'),
      'start'),
-    ('string-in-start', text_replaced('start: [0.01, 0.0, 0.03]', 'start: [0.01, x, 0.03]'),
+    ('string-in-start', text_replaced('start: [0.0075, 0.0, 0.03]', 'start: [0.01, x, 0.03]'),
      'start[1]'),
     ('string-remove', text_replaced('remove: true', 'remove: "yes"'), 'tumors[0].remove'),
     ('number-name', text_replaced('name: base', 'name: 42'), 'name'),
@@ -171,7 +282,7 @@ MALFORMED = [
     ('nan-speed', text_replaced('speed: 0.002', 'speed: .nan'), 'speed'),
     ('inf-speed', text_replaced('speed: 0.002', 'speed: .inf'), 'speed'),
     ('inf-margin', text_replaced('margin: 0.003', 'margin: .inf'), 'tumors[0].margin'),
-    ('nan-start', text_replaced('start: [0.01, 0.0, 0.03]', 'start: [.nan, 0.0, 0.03]'),
+    ('nan-start', text_replaced('start: [0.0075, 0.0, 0.03]', 'start: [.nan, 0.0, 0.03]'),
      'start[0]'),
     ('minus-inf-center',
      text_replaced('center: [0.0, 0.02, 0.03]', 'center: [0.0, -.inf, 0.03]'),
@@ -198,9 +309,9 @@ MALFORMED = [
      'tumors[0].marking.unsafe[0].after'),
     # geometric consistency
     ('start-inside-margin',
-     text_replaced('start: [0.01, 0.0, 0.03]', 'start: [0.001, 0.001, 0.03]'), 'start'),
+     text_replaced('start: [0.0075, 0.0, 0.03]', 'start: [0.001, 0.001, 0.03]'), 'start'),
     ('start-inside-second-margin',
-     text_replaced('start: [0.01, 0.0, 0.03]', 'start: [0.0, 0.0195, 0.03]'), 'start'),
+     text_replaced('start: [0.0075, 0.0, 0.03]', 'start: [0.0, 0.0195, 0.03]'), 'start'),
     ('duplicate-tumor-names', edited(_duplicate_names), 'tumors[1].name'),
     ('depth-unknown-tumor', text_replaced('tumor: target', 'tumor: nobody'), 'depth.tumor'),
     ('depth-preserved-tumor', text_replaced('tumor: target', 'tumor: other'), 'depth.tumor'),
@@ -226,7 +337,7 @@ MALFORMED = [
     ('duplicate-key', text_replaced('speed: 0.002', 'speed: 0.002\nspeed: 0.004'), '<yaml>'),
     ('duplicate-nested-key', text_replaced('margin: 0.003', 'margin: 0.003\n    margin: 0.004'),
      '<yaml>'),
-    ('yaml-syntax-error', text_replaced('start: [0.01, 0.0, 0.03]', 'start: [0.01, 0.0, 0.03'),
+    ('yaml-syntax-error', text_replaced('start: [0.0075, 0.0, 0.03]', 'start: [0.01, 0.0, 0.03'),
      '<yaml>'),
     ('yaml-bad-indent', text_replaced('    margin: 0.003', '  margin: 0.003'), '<yaml>'),
 ]
@@ -264,7 +375,7 @@ HUGE_INTEGER = '1' + '0' * 400  # a valid YAML int that no float can hold
 
 @pytest.mark.parametrize(('old', 'new', 'field'), [
     ('speed: 0.002', f'speed: {HUGE_INTEGER}', 'speed'),
-    ('start: [0.01, 0.0, 0.03]', f'start: [{HUGE_INTEGER}, 0.0, 0.03]', 'start[0]'),
+    ('start: [0.0075, 0.0, 0.03]', f'start: [{HUGE_INTEGER}, 0.0, 0.03]', 'start[0]'),
 ], ids=['speed', 'start'])
 def test_integer_too_large_for_a_float_is_rejected(tmp_path, old, new, field):
     """Reject an integer beyond float range with a ScenarioError, not an OverflowError."""
@@ -321,6 +432,140 @@ def test_parse_scenario_uses_given_source():
     data['speed'] = 'x'
     with pytest.raises(ScenarioError, match=r'^topic: speed: '):
         scenario_from_dict(data, source='topic')
+
+
+@pytest.mark.parametrize(('text', 'field'), [case[1:] for case in BOUNDED],
+                         ids=[case[0] for case in BOUNDED])
+def test_out_of_bounds_or_infeasible_file_is_rejected(tmp_path, text, field):
+    """Refuse values beyond the bounds and what the robot cannot do: one short line, the field."""
+    path = tmp_path / 'bad.yaml'
+    path.write_text(text, encoding='utf-8')
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(path)
+    error = info.value
+    assert error.field == field, str(error)
+    assert str(error) == f'{path}: {field}: {error.problem}'
+    assert '\n' not in str(error) and '\x00' not in str(error)
+    assert len(error.problem) <= MAX_PROBLEM_CHARS
+
+
+def _nested(depth, inner=''):
+    return '[' * depth + inner + ']' * depth
+
+
+def _alias_bomb(levels=9, width=9):
+    """Billion laughs: level k is `width` aliases of level k - 1 (width**levels strings)."""
+    lines = [f'l0: &l0 [{", ".join(["lol"] * width)}]']
+    lines += [f'l{k}: &l{k} [{", ".join([f"*l{k - 1}"] * width)}]' for k in range(1, levels + 1)]
+    return '\n'.join(lines) + f'\nname: *l{levels}\n'
+
+
+def _deepening_chain(links=10):
+    """Each alias nests its target one level deeper: shallow text, deep data."""
+    lines = [f'a0: &a0 {_nested(MAX_YAML_DEPTH - 5, "x")}']
+    lines += [f'a{k}: &a{k} [*a{k - 1}]' for k in range(1, links)]
+    return '\n'.join(lines) + '\n'
+
+
+# (id, YAML text): documents the bounded loader refuses as '<yaml>' before anything is built
+HOSTILE_YAML = [
+    ('deep-flow-nesting', f'name: base\nstart: {_nested(100_000)}\n'),
+    ('deep-block-nesting', 'name: base\nstart:\n' + ''.join(
+        f'{" " * (2 * level)}- \n' for level in range(1, 200))),
+    ('nested-just-above-the-bound', f'name: base\nstart: {_nested(MAX_YAML_DEPTH)}\n'),
+    ('alias-bomb', _alias_bomb()),
+    ('alias-deepening-chain', _deepening_chain()),
+    ('recursive-alias', 'name: base\nstart: &loop [0.0, *loop, 0.03]\n'),
+    ('undefined-alias', 'name: *nowhere\n'),
+    ('unhashable-key', '? [1, 2]\n: 3\n'),
+    ('huge-integer', 'name: base\nspeed: ' + '9' * 5000 + '\n'),
+    ('nul-byte', 'name: ba\x00se\n'),
+    ('two-documents', f'{BASE_YAML}---\n{BASE_YAML}'),
+    ('too-many-nodes', 'name: [' + ', '.join(['1'] * MAX_YAML_NODES) + ']\n'),
+]
+
+
+@pytest.mark.parametrize('text', [case[1] for case in HOSTILE_YAML],
+                         ids=[case[0] for case in HOSTILE_YAML])
+def test_hostile_yaml_is_refused_quickly_on_one_line(text):
+    """Refuse deep nests, alias bombs, recursive aliases and odd values as '<yaml>', fast."""
+    started = time.monotonic()
+    with pytest.raises(ScenarioError) as info:
+        parse_scenario(text, source='hostile.yaml')
+    assert time.monotonic() - started < HOSTILE_DEADLINE_S
+    assert info.value.field == '<yaml>', str(info.value)
+    assert str(info.value).startswith('hostile.yaml: <yaml>: not ')
+    assert '\n' not in str(info.value) and len(str(info.value)) <= 2 * MAX_PROBLEM_CHARS
+
+
+def test_nesting_at_the_bound_still_parses_to_a_schema_error():
+    """Accept MAX_YAML_DEPTH levels in the YAML layer: the schema then names the field."""
+    with pytest.raises(ScenarioError) as info:
+        parse_scenario(f'name: base\nstart: {_nested(MAX_YAML_DEPTH - 1)}\n')
+    assert info.value.field == 'start'
+
+
+def test_a_plain_alias_is_accepted():
+    """Use an anchor and an alias the ordinary way (the depth shell names its tumor by alias)."""
+    text = text_replaced('name: target', 'name: &t target').replace('tumor: target', 'tumor: *t')
+    scenario = parse_scenario(text)
+    assert scenario.depth.tumor == 'target'
+
+
+def test_a_type_error_in_a_huge_value_quotes_only_its_start(tmp_path):
+    """Name the field and quote at most MAX_REPR_CHARS of a huge wrong value, quickly."""
+    path = tmp_path / 'huge.yaml'
+    huge = '[' + ', '.join(['x' * 100] * 5000) + ']'  # 0.5 MB, within the node bound
+    path.write_text(text_replaced('name: base', f'name: {huge}'), encoding='utf-8')
+    started = time.monotonic()
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(path)
+    assert time.monotonic() - started < HOSTILE_DEADLINE_S
+    assert info.value.field == 'name'
+    assert len(info.value.problem) < MAX_REPR_CHARS + 40, info.value.problem
+
+
+def test_file_larger_than_the_cap_is_refused_unread(tmp_path):
+    """Refuse a file above MAX_SCENARIO_FILE_BYTES as '<file>' before parsing it."""
+    path = tmp_path / 'big.yaml'
+    path.write_text(BASE_YAML + '#' * MAX_SCENARIO_FILE_BYTES, encoding='utf-8')
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(path)
+    assert info.value.field == '<file>'
+    assert 'larger than' in info.value.problem
+    with pytest.raises(ScenarioError) as info:
+        parse_scenario(BASE_YAML + '#' * MAX_SCENARIO_FILE_BYTES)
+    assert info.value.field == '<yaml>'
+
+
+def test_unreadable_paths_are_scenario_errors(tmp_path):
+    """Refuse a NUL in the path, a directory and a file that is not UTF-8, as '<file>'."""
+    binary = tmp_path / 'binary.yaml'
+    binary.write_bytes(b'name: \xff\xfe\n')
+    for path in (f'{tmp_path}/bad\x00name.yaml', tmp_path, binary):
+        with pytest.raises(ScenarioError) as info:
+            load_scenario(path)
+        assert info.value.field == '<file>'
+        assert '\x00' not in str(info.value)
+
+
+def test_with_overrides_applies_the_bounds():
+    """Refuse an override beyond the bounds like the same value in the file."""
+    scenario = load_scenario('scenario1')
+    for overrides, field in (({'alpha': 5000.0}, 'alpha'), ({'duration': 1e300}, 'duration')):
+        with pytest.raises(ScenarioError) as info:
+            scenario.with_overrides(**overrides)
+        assert info.value.field == field
+
+
+def test_check_feasible_refuses_what_scenario_from_dict_accepts():
+    """Keep the two layers apart: the schema accepts overlapping tumors, check_feasible not."""
+    data = base_data()
+    _overlapping_tumors(data)
+    scenario = scenario_from_dict(data, source='layers.yaml')
+    with pytest.raises(ScenarioError, match=r'^layers\.yaml: tumors\[1\]\.center: '):
+        check_feasible(scenario)
+    assert check_feasible(load_scenario('scenario4')) == load_scenario('scenario4')
 
 
 # ---------------------------------------------------------------- bundled scenarios
@@ -475,82 +720,106 @@ name_text = st.text(
     alphabet=st.characters(codec='ascii', categories=('L', 'N', 'P', 'Zs')),
     min_size=1, max_size=12,
 ).filter(lambda text: text.strip())
+scenario_names = st.from_regex(r'[A-Za-z0-9_][A-Za-z0-9_.-]{0,11}', fullmatch=True)
 unit_component = st.floats(-1.0, 1.0, **finite)
 normals = st.tuples(unit_component, unit_component, unit_component).filter(
     lambda v: math.hypot(*v) > 0.1
 )
 
-TUMOR_SPACING = 0.05  # m between tumor centres along x: far apart for every margin below
+# Feasible by construction: one tumor per row, rows 8 mm apart along y (centres >= 7 mm apart,
+# margins <= 2 mm, loops within 3.5 mm of their centre), the start beside them at x = -7 mm:
+# every point inside the operating box (|x| <= 4.5 mm, |y| <= 12 mm near z = 0.03 m).
+TUMOR_ROWS_Y = (-0.008, 0.0, 0.008)  # m
+START_X = -0.007  # m
+MAX_LOOP_RADIUS = 0.0035  # m: margin <= 2 mm plus clearance <= 1.5 mm
+# Explicit points and unsafe insertions sit at least this fraction of the margin from the centre
+# (check_feasible refuses marking points at a centre).
+INSIDE_FRACTION = (0.3, 0.9)
+
+
+def _offset(draw, low, high):
+    """Draw a vector of random direction and a length in [low, high]."""
+    direction = np.asarray(draw(normals))
+    length = draw(st.floats(low, high, **finite))
+    return direction / np.linalg.norm(direction) * length
 
 
 @st.composite
 def tumor_dicts(draw, index):
     center = [
-        index * TUMOR_SPACING + draw(st.floats(-0.002, 0.002, **finite)),
-        draw(st.floats(-0.01, 0.01, **finite)),
-        draw(st.floats(0.02, 0.05, **finite)),
+        draw(st.floats(-0.001, 0.001, **finite)),
+        TUMOR_ROWS_Y[index] + draw(st.floats(-0.0005, 0.0005, **finite)),
+        0.03 + draw(st.floats(-0.002, 0.002, **finite)),
     ]
-    margin = draw(st.floats(0.0005, 0.005, **finite))
+    margin = draw(st.floats(0.0005, 0.002, **finite))
     remove = draw(st.booleans())
     tumor = {'center': center, 'margin': margin, 'remove': remove}
     if not remove:
-        return tumor, {'center': center, 'margin': margin, 'remove': False}
+        return tumor, {'center': center, 'margin': margin, 'remove': False}, []
     if draw(st.booleans()):
         count = draw(st.integers(3, 16))
         marking = {'count': count}
         expected = {'count': count, 'clearance': DEFAULT_CLEARANCE,
                     'normal': list(DEFAULT_NORMAL)}
         if draw(st.booleans()):
-            marking['clearance'] = expected['clearance'] = draw(st.floats(0.0, 0.002, **finite))
+            marking['clearance'] = expected['clearance'] = draw(st.floats(0.0, 0.0015, **finite))
         if draw(st.booleans()):
             marking['normal'] = expected['normal'] = list(draw(normals))
-        unsafe = draw(st.lists(
-            st.fixed_dictionaries({
-                'after': st.integers(0, count - 1),
-                'point': st.tuples(*(st.floats(-0.001, 0.001, **finite),) * 3).map(
-                    lambda offset: [c + o for c, o in zip(center, offset, strict=True)]),
-            }),
-            max_size=3,
-        ))
+        unsafe = [
+            {'after': draw(st.integers(0, count - 1)),
+             'point': [float(c + o) for c, o in zip(
+                 center, _offset(draw, *(f * margin for f in INSIDE_FRACTION)), strict=True)]}
+            for _ in range(draw(st.integers(0, 3)))
+        ]
         if unsafe:
             marking['unsafe'] = expected['unsafe'] = unsafe
+        loop = [margin + expected['clearance']]
     else:
-        points = draw(st.lists(
-            st.tuples(*(st.floats(-0.01, 0.01, **finite),) * 3).map(
-                lambda offset: [c + o for c, o in zip(center, offset, strict=True)]),
-            min_size=3, max_size=8,
-        ))
+        count = draw(st.integers(3, 8))
+        step = 2 * math.pi / count
+        points = []
+        for point in range(count):
+            angle = point * step + draw(st.floats(-0.2 * step, 0.2 * step, **finite))
+            radius = draw(st.floats(0.3 * margin, 1.5 * margin + 0.0005, **finite))
+            points.append([center[0] + radius * math.cos(angle),
+                           center[1] + radius * math.sin(angle),
+                           center[2] + draw(st.floats(-0.0005, 0.0005, **finite))])
         marking = {'points': points}
         expected = {'points': points}
+        loop = [math.dist(point, center) for point in points]
     tumor['marking'] = marking
-    return tumor, {'center': center, 'margin': margin, 'remove': True, 'marking': expected}
+    return tumor, {'center': center, 'margin': margin, 'remove': True, 'marking': expected}, loop
 
 
 @st.composite
 def scenario_dicts(draw):
     """Return (file data, the to_dict() the parsed scenario must produce)."""
     names = draw(st.lists(name_text, min_size=1, max_size=3, unique=True))
-    data = {'name': draw(name_text)}
+    data = {'name': draw(scenario_names)}
     expected = {'name': data['name']}
     if draw(st.booleans()):
         data['description'] = expected['description'] = draw(name_text)
-    start = [-TUMOR_SPACING, draw(st.floats(-0.01, 0.01, **finite)), 0.03]
+    start = [START_X, draw(st.floats(-0.01, 0.01, **finite)), 0.03]
     data['start'] = expected['start'] = start
-    data['speed'] = expected['speed'] = draw(st.floats(1e-4, 0.01, **finite))
+    data['speed'] = expected['speed'] = draw(st.floats(5e-4, 0.01, **finite))
     if draw(st.booleans()):
         data['duration'] = expected['duration'] = draw(st.floats(0.1, 100.0, **finite))
     if draw(st.booleans()):
         data['alpha'] = expected['alpha'] = draw(st.floats(0.01, 10.0, **finite))
     data['tumors'] = []
     expected['tumors'] = []
+    loops = {}
     for index, name in enumerate(names):
-        tumor, tumor_expected = draw(tumor_dicts(index))
+        tumor, tumor_expected, loop = draw(tumor_dicts(index))
         data['tumors'].append({'name': name, **tumor})
         expected['tumors'].append({'name': name, **tumor_expected})
+        loops[name] = loop
     removed = [tumor for tumor in data['tumors'] if tumor['remove']]
     if removed and draw(st.booleans()):
         tumor = draw(st.sampled_from(removed))
-        radius = tumor['margin'] + draw(st.floats(1e-5, 0.005, **finite))
+        # outside the margin and every (non-inserted) marking point: the shell contains the loop
+        inner = max([tumor['margin'], *loops[tumor['name']]])
+        radius = inner + draw(st.floats(1e-5, 0.003, **finite))
         data['depth'] = expected['depth'] = {'tumor': tumor['name'], 'radius': radius}
     return data, expected
 

@@ -38,7 +38,7 @@ def _row(alpha: float, **fields: object) -> SweepRow:
 def test_table_lists_runs_in_alpha_order_with_units_and_verdicts() -> None:
     """Sort by alpha, show um/deg/mm/1/s values, and say SAFE, UNSAFE (count) or FAILED."""
     rows = [
-        _row(200.0, safe=False, min_h=-2.2e-6, violations=22, lambda_min=None,
+        _row(12.0, safe=False, min_h=-2.2e-6, violations=22, lambda_min=None,
              lambda_median=None),
         _row(0.4),
         SweepRow(alpha=1.5, bag='bags/alpha-1.5', error='the graph failed: stalled'),
@@ -49,7 +49,7 @@ def test_table_lists_runs_in_alpha_order_with_units_and_verdicts() -> None:
     for column in ('alpha (1/s)', 'min h (um)', 'swept (deg)', 'clearance (mm)',
                    'tracking (mm)', 'lambda min/med (1/s)', 'alpha/lambda', 'verdict'):
         assert column in header
-    assert [line.split()[0] for line in lines[1:]] == ['0.4', '1.5', '200']
+    assert [line.split()[0] for line in lines[1:]] == ['0.4', '1.5', '12']
     safe = lines[1].split()
     assert safe[1:8] == ['300.000', '359.3', '0.560', '0.720', '205/222', '0.00195', 'SAFE']
     assert lines[2].endswith('FAILED: the graph failed: stalled')
@@ -67,11 +67,12 @@ def test_row_json_carries_the_verdict() -> None:
 
 def test_first_crossing_brackets_where_h_goes_below_a_level() -> None:
     """The last alpha at or above the level and the next one below it."""
-    rows = [_row(10.0, min_h=4e-7), _row(50.0, min_h=3e-8), _row(100.0, min_h=-7.7e-7),
-            _row(200.0, min_h=-2.2e-6), _row(1.0, min_h=2e-4),
-            SweepRow(alpha=150.0, bag='x', error='failed')]
-    assert first_crossing(rows, 0.0) == (50.0, 100.0)
-    assert first_crossing(rows, -TOLERANCE_M) == (100.0, 200.0)
+    # min h falls as alpha grows (alphas within bounds.alpha_limit, 15.9 1/s at 1000 Hz)
+    rows = [_row(1.5, min_h=4e-7), _row(3.0, min_h=3e-8), _row(6.0, min_h=-7.7e-7),
+            _row(12.0, min_h=-2.2e-6), _row(0.4, min_h=2e-4),
+            SweepRow(alpha=9.0, bag='x', error='failed')]
+    assert first_crossing(rows, 0.0) == (3.0, 6.0)
+    assert first_crossing(rows, -TOLERANCE_M) == (6.0, 12.0)
     assert first_crossing(rows, -1e-3) is None
 
 
@@ -171,4 +172,26 @@ def test_sweep_rejects_a_bad_scenario_before_running(
     out = tmp_path / 'sweep'
     assert esd_main(['sweep', str(bad), '--alpha', '0.4', '--out', str(out)]) == 2
     assert str(bad) in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_sweep_refuses_alphas_beyond_the_bound_before_running(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Exit 2 with the reason (safety breaks at large alpha), one line; no sweep directory."""
+    out = tmp_path / 'sweep'
+    for alphas, names in ((['0.4', '100'], '--alpha: must be <= 15.9 1/s at 1000 Hz, got 100'),
+                          (['10', '200'], '--alpha: must be <= 15.9 1/s at 1000 Hz, got 200'),
+                          (['0.4', '10'], '--alpha: must be <= 3.5 1/s at 100 Hz, got 10'),
+                          (['0.123456', '0.1234561'], 'would share the bag alpha-0.123456')):
+        rate = ['--rate', '100'] if '3.5 1/s' in names else []
+        assert esd_main(['sweep', 'scenario1', '--alpha', *alphas, '--out', str(out),
+                         *rate]) == 2
+        error = capsys.readouterr().err
+        assert names in error and len(error.splitlines()) == 1, error
+    for extra, names in ((['--rate', '1e9'], '--rate: '),
+                         (['--duration', '1e300'], '--duration: '),
+                         (['--jobs', '1000'], '--jobs: ')):
+        assert esd_main(['sweep', 'scenario1', '--alpha', '0.4', '--out', str(out), *extra]) == 2
+        assert names in capsys.readouterr().err
     assert not out.exists()

@@ -12,10 +12,13 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
 from esd_ros.cli import main as esd_main
-from esd_ros.model.planner import CutPlanner
+from esd_ros.exit_codes import EXIT_INCOMPLETE, EXIT_SAFE, EXIT_UNSAFE, EXIT_UNVERIFIABLE
+from esd_ros.model.planner import CutPlanner, circle_basis, marking_plane_normal
 from esd_ros.model.scenario import load_scenario
 from esd_ros.verify import (
     StampedSeries,
+    Verdict,
+    alpha_in_force,
     cbf_condition,
     swept_degrees,
     tracking_rate,
@@ -69,28 +72,53 @@ def circle_around_target(radius_m: float, samples: int = 2000) -> np.ndarray:
     return center + radius_m * ring
 
 
+def cut_around_target(radius_m: float) -> np.ndarray:
+    """
+    Tip positions of a whole scenario1 run at 1 kHz that cut once around its target.
+
+    The tip waits on the circle until the planner's loop window opens, goes round once during
+    it and waits again until the run's end: full coverage, a cut of 360 degrees.
+    """
+    scenario = load_scenario('scenario1')
+    planner = CutPlanner(scenario)
+    window = planner.loop_windows[0]
+    tumor = scenario.tumor(window.tumor)
+    times = np.arange(round(planner.duration * 1e9 / PERIOD_NS) + 1) * PERIOD_NS / 1e9
+    phase = np.clip((times - window.start_time) / (window.end_time - window.start_time), 0, 1)
+    e1, e2, _ = circle_basis(tuple(marking_plane_normal(tumor)))
+    angles = 2.0 * math.pi * phase
+    return (np.asarray(tumor.center) + radius_m * (np.cos(angles)[:, None] * e1
+                                                   + np.sin(angles)[:, None] * e2))
+
+
 @pytest.fixture
 def scenario_text() -> str:
     """Return the YAML of scenario1, as /scenario would carry it."""
     return load_scenario('scenario1').to_yaml()
 
 
-def test_safe_bag_passes(tmp_path: Path, scenario_text: str) -> None:
-    """Judge a trajectory 0.5 mm outside the margin safe, from the bag alone."""
+def test_safe_bag_passes(tmp_path: Path, scenario_text: str,
+                         capsys: pytest.CaptureFixture[str]) -> None:
+    """Judge a whole run cutting 0.5 mm outside the margin SAFE, from the bag alone."""
     margin = load_scenario('scenario1').tumors[0].margin
-    bag = write_bag(tmp_path / 'safe', circle_around_target(margin + 5e-4), scenario_text)
+    bag = write_bag(tmp_path / 'safe', cut_around_target(margin + 5e-4), scenario_text)
     report = verify_bag(bag)
     assert report.safe
-    assert report.exit_code == 0
+    assert report.verdict is Verdict.SAFE and report.reasons == []
+    assert report.exit_code == EXIT_SAFE
     assert report.constraints[0].min_value == pytest.approx(5e-4, abs=1e-12)
-    assert esd_main(['verify', str(bag)]) == 0
+    assert report.coverage.complete and report.task.done
+    assert report.cuts[0].swept_degrees == pytest.approx(360.0, abs=0.01)
+    capsys.readouterr()
+    assert esd_main(['verify', str(bag)]) == EXIT_SAFE
+    assert capsys.readouterr().out.splitlines()[-1] == 'verdict: SAFE'
 
 
 def test_dip_of_ten_micrometres_is_unsafe(tmp_path: Path, scenario_text: str,
                                           capsys: pytest.CaptureFixture[str]) -> None:
     """Judge a single sample 10 um inside the margin unsafe, with exit status 1."""
     margin = load_scenario('scenario1').tumors[0].margin
-    positions = circle_around_target(margin + 5e-4)
+    positions = cut_around_target(margin + 5e-4)
     center = np.asarray(load_scenario('scenario1').tumors[0].center)
     positions[700] = center + (margin - DIP_M) * np.array([1.0, 0.0, 0.0])
     bag = write_bag(tmp_path / 'dip', positions, scenario_text)
@@ -100,9 +128,11 @@ def test_dip_of_ten_micrometres_is_unsafe(tmp_path: Path, scenario_text: str,
     assert report.constraints[0].min_value == pytest.approx(-DIP_M, abs=1e-12)
     assert report.constraints[0].min_time == pytest.approx(0.7)
     capsys.readouterr()
-    assert esd_main(['verify', str(bag), '--json']) == 1
+    assert esd_main(['verify', str(bag), '--json']) == EXIT_UNSAFE
     verdict = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert verdict['verdict'] == 'UNSAFE'
+    assert verdict['verdict'] == 'UNSAFE' and verdict['exit_code'] == EXIT_UNSAFE
+    assert verdict['reasons'] == [
+        'tumor/target: 1 samples with h < -1e-06 m, min -0.0100 mm at t = 0.700 s']
     assert verdict['constraints'][0]['violations'] == 1
 
 
@@ -293,7 +323,8 @@ def test_truncated_bag_judges_what_was_read(tmp_path: Path, scenario_text: str,
     early_dip[5000] = center + (margin - DIP_M) * np.array([1.0, 0.0, 0.0])
     late_dip = circle_around_target(margin + 5e-4, samples)
     late_dip[29_000] = center + (margin - DIP_M) * np.array([1.0, 0.0, 0.0])
-    for name, positions, expected in (('early', early_dip, 1), ('late', late_dip, 0)):
+    for name, positions, expected in (('early', early_dip, EXIT_UNSAFE),
+                                      ('late', late_dip, EXIT_INCOMPLETE)):
         bag = cut_bag(write_bag(tmp_path / name, positions, scenario_text), 0.5)
         capsys.readouterr()
         assert esd_main(['verify', str(bag), '--json']) == expected, name
@@ -301,8 +332,13 @@ def test_truncated_bag_judges_what_was_read(tmp_path: Path, scenario_text: str,
         assert verdict['truncated'] is True
         assert 'metadata.yaml' in verdict['completeness']['truncation']
         assert 0 < verdict['samples'] < samples
+        assert any(reason.startswith('TRUNCATED: ') for reason in verdict['reasons'])
         assert esd_main(['verify', str(bag)]) == expected
-        assert 'TRUNCATED' in capsys.readouterr().out
+        out = capsys.readouterr().out
+        assert 'TRUNCATED' in out
+        # A violation read before the cut is UNSAFE; none is INCOMPLETE, never SAFE.
+        word = 'UNSAFE' if expected == EXIT_UNSAFE else 'INCOMPLETE'
+        assert out.splitlines()[-1].startswith(f'verdict: {word} (')
 
 
 def test_bare_mcap_file_gives_the_same_verdict(tmp_path: Path, scenario_text: str) -> None:
@@ -316,19 +352,25 @@ def test_bare_mcap_file_gives_the_same_verdict(tmp_path: Path, scenario_text: st
     assert from_file.cuts == from_directory.cuts
 
 
-def test_scenario_file_overrides_the_bag(tmp_path: Path, scenario_text: str,
-                                         capsys: pytest.CaptureFixture[str]) -> None:
-    """Judge a bag without /scenario with --scenario; warn when it differs from /scenario."""
+def test_scenario_file_judges_the_bag_too(tmp_path: Path, scenario_text: str,
+                                          capsys: pytest.CaptureFixture[str]) -> None:
+    """Judge a bag without /scenario with --scenario; both when it differs from /scenario."""
     margin = load_scenario('scenario1').tumors[0].margin
-    positions = circle_around_target(margin + 5e-4)
+    positions = cut_around_target(margin + 5e-4)
     bare = write_bag(tmp_path / 'noscenario', positions, None)
-    assert esd_main(['verify', str(bare), '--scenario', 'scenario1']) == 0
+    assert esd_main(['verify', str(bare), '--scenario', 'scenario1']) == EXIT_SAFE
     with_scenario = write_bag(tmp_path / 'scenario', positions, scenario_text)
+    assert esd_main(['verify', str(with_scenario), '--scenario', 'scenario1']) == EXIT_SAFE
     capsys.readouterr()
-    assert esd_main(['verify', str(with_scenario), '--scenario', 'scenario2', '--json']) == 0
+    status = esd_main(['verify', str(with_scenario), '--scenario', 'scenario2', '--json'])
     verdict = json.loads(capsys.readouterr().out)
-    assert verdict['scenario'] == 'scenario2'
-    assert any('differs' in warning for warning in verdict['warnings'])
+    # Safe under both; the conflict alone makes the run unverifiable.
+    assert status == EXIT_UNVERIFIABLE and verdict['verdict'] == 'UNVERIFIABLE'
+    assert [c['scenario'] for c in verdict['scenario_candidates']] == ['scenario2', 'scenario1']
+    assert [c['violations'] for c in verdict['scenario_candidates']] == [0, 0]
+    assert verdict['scenario_candidates'][1]['verdict'] == 'SAFE'
+    assert any("differs from the bag's /scenario (scenario1)" in reason
+               for reason in verdict['reasons'])
     assert esd_main(['verify', str(with_scenario), '--scenario', 'no-such-scenario']) == 2
 
 
@@ -338,15 +380,22 @@ def test_json_has_every_section(tmp_path: Path, capsys: pytest.CaptureFixture[st
 
     bag = write_topics(tmp_path / 'full', _full_run(300))
     capsys.readouterr()
-    assert esd_main(['verify', str(bag), '--json']) == 0
+    # 0.3 s of a 15.7 s scenario: judged, and said to be incomplete.
+    assert esd_main(['verify', str(bag), '--json']) == EXIT_INCOMPLETE
     out = capsys.readouterr().out
     verdict = json.loads(out, parse_constant=lambda name: pytest.fail(f'{name} in JSON'))
     assert set(verdict) == {
         'source', 'scenario', 'scenario_source', 'samples', 'duration', 'tolerance',
         'constraints', 'cuts', 'message_counts', 'alpha', 'alpha_source', 'tracking',
         'conservatism', 'completeness', 'warnings', 'safe', 'verdict', 'truncated',
-        'disturbance', 'disturbance_torque_bound',
+        'disturbance', 'disturbance_torque_bound', 'exit_code', 'reasons', 'findings',
+        'sample_check', 'coverage', 'task', 'integrity', 'scenario_candidates',
+        'parameter_changes', 'faults',
     }
+    assert set(verdict['coverage']) >= {'claimed_duration', 'first_time', 'last_time',
+                                        'largest_gap', 'problems', 'complete'}
+    assert set(verdict['integrity']) >= {'chunks', 'chunks_with_crc', 'problems'}
+    assert set(verdict['task']) >= {'path_length', 'problems', 'done'}
     assert set(verdict['constraints'][0]) == {
         'label', 'kind', 'enforced_samples', 'min_value', 'min_time', 'violations',
         'first_enforced_time', 'cbf_condition', 'command_condition',
@@ -360,3 +409,78 @@ def test_json_has_every_section(tmp_path: Path, capsys: pytest.CaptureFixture[st
     assert set(verdict['completeness']) >= {'truncated', 'plant_rate_hz', 'topics', 'complete'}
     assert set(verdict['cuts'][0]) >= {'swept_degrees', 'median_clearance', 'max_clearance',
                                        'median_path_deviation', 'max_path_deviation'}
+
+
+def test_alpha_in_force_follows_the_recorded_events() -> None:
+    """Use the gain set before each sample; the larger one where a tick is ambiguous."""
+    stamps = np.arange(10) * PERIOD_NS
+    events = [(int(4.5 * PERIOD_NS), 2.0), (7 * PERIOD_NS, 0.5)]
+    np.testing.assert_array_equal(alpha_in_force(stamps, 0.4, []), np.full(10, 0.4))
+    # Sample 4 (within a period before the set at 4.5) and sample 7 (stamped at the set, which
+    # the tick of 7 may or may not have seen) get the larger of the two gains.
+    np.testing.assert_array_equal(
+        alpha_in_force(stamps, 0.4, events, PERIOD_NS),
+        [0.4, 0.4, 0.4, 0.4, 2.0, 2.0, 2.0, 2.0, 0.5, 0.5],
+    )
+
+
+def test_cbf_condition_with_a_gain_per_sample() -> None:
+    """Judge each interval with the gain at its start: the same approach, two gains."""
+    times = np.arange(2000) * 1e-3
+    values = 1e-3 * np.exp(-1.5 * 0.4 * times)
+    enforced = np.ones(times.size, dtype=bool)
+    gains = np.where(times < 1.0, 0.4, 1.0)
+    report = cbf_condition(times, values, enforced, gains)
+    # h' = -0.6 h breaks the condition with alpha 0.4 (first second) but not with alpha 1.
+    assert report.violations == 1000
+    assert report.worst_time < 1.0
+
+
+def test_non_finite_and_implausible_samples_are_never_judged_silently() -> None:
+    """Leave NaN, inf, far and out-of-order samples out of the judgement, and say so."""
+    scenario = load_scenario('scenario1')
+    positions = cut_around_target(scenario.tumors[0].margin + 5e-4)
+    stamps = np.arange(len(positions)) * PERIOD_NS
+    positions[100] = math.nan
+    positions[200, 1] = math.inf
+    positions[300] = (2.0, 0.0, 0.0)
+    stamps[[400, 401]] = stamps[[401, 400]]
+    report = verify_trajectory(scenario, stamps, positions)
+    check = report.sample_check
+    assert (check.non_finite, check.implausible, check.stamp_backsteps) == (2, 1, 1)
+    assert check.non_finite_first_time == pytest.approx(0.1)
+    assert check.implausible_first_time == pytest.approx(0.3)
+    assert check.stamp_backstep_first_time == pytest.approx(0.4)
+    assert check.judged == len(positions) - 3
+    assert report.safe and report.verdict is Verdict.UNVERIFIABLE
+    assert report.exit_code == EXIT_UNVERIFIABLE
+    assert report.reasons == [
+        f'2 of {len(positions)} /ee_pose samples have non-finite (NaN or inf) positions, '
+        'first at t = 0.100 s: not judged',
+        f'1 of {len(positions)} /ee_pose samples have positions farther than 1 m from the '
+        'base, first at t = 0.300 s: not judged',
+        f'1 of {len(positions)} /ee_pose samples have stamps at or before the sample recorded '
+        'before them, first at t = 0.400 s: not judged',
+    ]
+
+
+def test_a_plant_run_until_stopped_claims_no_length() -> None:
+    """Judge the start and the gaps of a realtime run without a duration, not its end."""
+    from esd_ros.verify import RecordingFacts
+
+    scenario = load_scenario('scenario1')
+    positions = cut_around_target(scenario.tumors[0].margin + 5e-4)[:3000]
+    stamps = np.arange(len(positions)) * PERIOD_NS
+    claimed = verify_trajectory(scenario, stamps, positions)
+    assert claimed.coverage.problems == (
+        '/ee_pose covers 0.000-2.999 s of 15.678 s '
+        "(the planner's default (path time + 2 s))",)
+    stopped = verify_trajectory(scenario, stamps, positions,
+                                recording=RecordingFacts(until_stopped=True))
+    assert stopped.coverage.claimed_duration is None and stopped.coverage.complete
+    assert stopped.verdict is Verdict.TASK_NOT_DONE   # the cut was not made in 3 s
+    # A duration in /scenario is a claim even then.
+    short = scenario.with_overrides(duration=5.0)
+    assert verify_trajectory(short, stamps, positions, recording=RecordingFacts(
+        until_stopped=True)).coverage.problems == (
+        '/ee_pose covers 0.000-2.999 s of 5.000 s (/scenario duration)',)

@@ -274,7 +274,7 @@ def test_controller_sends_no_coasting_effort_without_a_joint_state(graph) -> Non
 
 
 def test_plant_brakes_on_its_own_when_the_command_stops(graph) -> None:
-    """Brake (-K q', not zero effort) from command_hold after /joint_command stops; stop."""
+    """Coast past command_hold, brake (-K q', not zero) from input_timeout after the last one."""
     context, add, spin_until = graph
     plant = add(EndoscopePlantNode(context=context, parameter_overrides=[
         Parameter('scenario', value='scenario1'), Parameter('wait_for_graph', value=False),
@@ -292,12 +292,16 @@ def test_plant_brakes_on_its_own_when_the_command_stops(graph) -> None:
     last = source.stop()
     spin_until(lambda: len(probe.after(last + TIMEOUT_NS + 50 * PERIOD_NS)) >= 10,
                'fifty ticks after the timeout')
-    # The hold ends 2 ms after the last command arrived (its receive time, ~its send time): the
-    # plant brakes from then on, opposing the velocity, not coasting.
-    after = probe.after(last + COMMAND_HOLD_NS + ALLOWANCE_NS)
+    # Between the hold (2 ms) and the timeout (50 ms) the command is late, not missing: coast.
+    late = [effort for when, (effort, _) in probe.samples
+            if last + COMMAND_HOLD_NS + ALLOWANCE_NS <= when <= last + TIMEOUT_NS]
+    assert late and all(effort == (0.0, 0.0, 0.0) for effort in late), late[:3]
+    # From the timeout on (receive time, ~the send time) the plant brakes, opposing the
+    # velocity: never coasting on.
+    after = probe.after(last + TIMEOUT_NS + ALLOWANCE_NS)
     moving = [(effort, velocity) for _, (effort, velocity) in after if velocity[0] > 1e-9]
-    assert moving, 'the joint was still moving when the hold ended'
-    assert all(effort[0] < 0.0 and effort[0] != -push for effort, velocity in moving)
+    assert moving, 'the joint was still moving when the timeout passed'
+    assert all(effort[0] < 0.0 for effort, velocity in moving)
     peak = max(velocity[0] for _, (_, velocity) in probe.samples)
     final = probe.samples[-1][1][1][0]
     assert peak > 0.0 and abs(final) < 1e-3 * peak, (peak, final)

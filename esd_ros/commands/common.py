@@ -8,18 +8,28 @@ import datetime as dt
 import math
 from pathlib import Path
 import sys
-from typing import Any
+from typing import Any, NoReturn
 
 from esd_ros.exit_codes import (  # noqa: F401 - re-exported for the subcommands
     EXIT_BAD_INPUT,
+    EXIT_INCOMPLETE,
     EXIT_INTERRUPTED,
     EXIT_RUN_FAILED,
     EXIT_SAFE,
+    EXIT_TASK_NOT_DONE,
     EXIT_UNSAFE,
+    EXIT_UNVERIFIABLE,
 )
 
 DEFAULT_SCENARIO = 'scenario3'
 DEFAULT_BAG_ROOT = Path('bags')
+# One-line error messages: a quoted argument is cut to this many characters, a whole message to
+# this many (a node's reason, a library's exception).
+MAX_ARGUMENT_QUOTE = 80
+MAX_ERROR_CHARS = 400
+# What a recorder leaves in a bag directory before anything was recorded.
+BAG_METADATA_FILE = 'metadata.yaml'
+BAG_STORAGE_SUFFIX = '.mcap'
 
 
 def error(message: str) -> None:
@@ -63,6 +73,83 @@ def non_negative_float(text: str) -> float:
     """
     return _bounded_float(text, allow_zero=True)
 
+
+def number(text: str) -> float:
+    """
+    Parse a number, any float (argparse type); its range is checked with the run's other input.
+
+    The run arguments are checked in :func:`check_run_input` rather than here, so that a value
+    out of range gives the one-line message of every other bad input (argparse would print its
+    usage too).
+
+    :param text: the argument.
+    :return: the number (possibly nan, inf or negative).
+    :raises argparse.ArgumentTypeError: when it is not a number.
+    """
+    try:
+        return float(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f'{text[:MAX_ARGUMENT_QUOTE]!r} is not a number') from err
+
+
+def one_line(text: object) -> str:
+    """
+    Make an error's text one line of bounded length (a node's reason, a library's message).
+
+    :param text: the error or its text.
+    :return: whitespace runs as single spaces, cut to MAX_ERROR_CHARS.
+    """
+    line = ' '.join(str(text)[:4 * MAX_ERROR_CHARS].split())
+    line = line.encode('unicode_escape').decode('ascii') if not line.isprintable() else line
+    return line if len(line) <= MAX_ERROR_CHARS else line[:MAX_ERROR_CHARS - 3] + '...'
+
+
+def rate_problem(rate_hz: float) -> str | None:
+    """
+    Check a run's rate against the run bounds and the integer-nanosecond clock.
+
+    :param rate_hz: the plant (and node) rate (Hz).
+    :return: None when usable, else what is wrong.
+    """
+    from esd_ros.model.bounds import MAX_RATE_HZ, MIN_RATE_HZ
+    from esd_ros.model.timebase import period_ns
+
+    if not (math.isfinite(rate_hz) and MIN_RATE_HZ <= rate_hz <= MAX_RATE_HZ):
+        return f'must be in {MIN_RATE_HZ:g}..{MAX_RATE_HZ:g} Hz, got {rate_hz:g}'
+    try:
+        period_ns(rate_hz)
+    except ValueError as err:
+        return f'{err} (the clock counts whole nanoseconds)'
+    return None
+
+
+def duration_problem(duration_s: float) -> str | None:
+    """
+    Check a run length against the run bounds.
+
+    :param duration_s: the run length (s).
+    :return: None when usable, else what is wrong.
+    """
+    from esd_ros.model.bounds import MAX_DURATION_S
+
+    if not (math.isfinite(duration_s) and 0.0 < duration_s <= MAX_DURATION_S):
+        return f'must be > 0 and <= {MAX_DURATION_S:g} s, got {duration_s:g}'
+    return None
+
+
+def path_problem(text: str) -> str | None:
+    """
+    Check a path argument for characters no file name should have.
+
+    :param text: the path as given.
+    :return: None when usable, else what is wrong.
+    """
+    if not text.isprintable():
+        return (f'must not contain control characters, got '
+                f'{text[:MAX_ARGUMENT_QUOTE].encode("unicode_escape").decode("ascii")!r}')
+    return None
+
+
 class BadRunInput(Exception):
     """A run's input was rejected; the message has been printed."""
 
@@ -74,50 +161,139 @@ class RunInput:
     scenario: Any        # the effective Scenario (file + command-line overrides)
     scenario_path: Path  # the file the nodes load
     bag: Path            # the bag directory to create (its parent exists)
+    created: tuple[Path, ...] = ()  # the bag's parents this check made, deepest first
+
+
+def _refuse(message: str, cause: BaseException | None = None) -> NoReturn:
+    error(message)
+    raise BadRunInput(message) from cause
 
 
 def check_run_input(args: argparse.Namespace) -> RunInput:
     """
-    Check a run's scenario, start and bag path before any node starts (bad input: exit 2).
+    Check everything a run is given before any node starts (bad input: exit 2, nothing made).
 
-    :param args: parsed arguments with scenario, alpha, duration and bag.
+    The numbers against esd_ros.model.bounds (the ranges the nodes enforce): ``--rate`` (and a
+    whole-nanosecond period), ``--duration``, ``--alpha`` and the scenario's alpha at that rate;
+    the scenario file (schema, bounds and what the robot can do, see
+    :func:`esd_ros.model.scenario.check_feasible`); the bag path (printable, new, its parent
+    writable; by default ``bags/<scenario name>-<UTC stamp>``). Only then are the bag's parent
+    directories created; the bag itself is the recorder's.
+
+    :param args: parsed arguments with scenario, rate, alpha, duration and bag.
     :return: the checked input.
-    :raises BadRunInput: after printing what is wrong (file, field, path).
+    :raises BadRunInput: after printing what is wrong on one line (file or argument, field,
+        problem).
     """
     from esd_ros.bag_writer import BagPathError, check_bag_path
-    from esd_ros.model.robot import EndoscopeRobot, UnreachableError
+    from esd_ros.model.bounds import check_alpha
+    from esd_ros.model.defaults import DEFAULT_ALPHA
     from esd_ros.model.scenario import ScenarioError, load_scenario, resolve_scenario_path
 
+    problem = rate_problem(args.rate)
+    if problem is not None:
+        _refuse(f'--rate: {problem}')
+    if args.duration is not None:
+        problem = duration_problem(args.duration)
+        if problem is not None:
+            _refuse(f'--duration: {problem}')
+    if args.alpha is not None:
+        problem = check_alpha(args.alpha, args.rate)
+        if problem is not None:
+            _refuse(f'--alpha: {problem}')
+    for option, value in (('--bag', args.bag), ('--log-dir', getattr(args, 'log_dir', None))):
+        problem = None if value is None else path_problem(value)
+        if problem is not None:
+            _refuse(f'{option}: {problem}')
     try:
         scenario = load_scenario(args.scenario)
         effective = scenario.with_overrides(alpha=args.alpha, duration=args.duration)
     except ScenarioError as err:
-        error(str(err))
-        raise BadRunInput from err
-    try:
-        EndoscopeRobot().inverse_kinematics(effective.start)
-    except UnreachableError as err:
-        error(f'{scenario.source}: start: not reachable by the endoscope: {err}')
-        raise BadRunInput from err
+        _refuse(str(err), err)
+    if args.alpha is None:
+        alpha = DEFAULT_ALPHA if effective.alpha is None else effective.alpha
+        problem = check_alpha(alpha, args.rate)
+        if problem is not None and effective.alpha is None:
+            _refuse(f'--rate: too slow for the default alpha {alpha:g} 1/s: {problem}')
+        if problem is not None:
+            _refuse(f'{scenario.source}: alpha: {problem}')
     bag = Path(args.bag) if args.bag else default_bag_path(effective.name)
     try:
         check_bag_path(bag)
     except BagPathError as err:
-        error(str(err))
-        raise BadRunInput from err
-    bag.parent.mkdir(parents=True, exist_ok=True)
+        _refuse(one_line(err), err)
+    created = tuple(parent for parent in bag.parents if not parent.exists())
+    try:
+        bag.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        _refuse(f'bag path {bag}: cannot create its directory: {one_line(err)}', err)
     return RunInput(scenario=effective, scenario_path=resolve_scenario_path(args.scenario),
-                    bag=bag)
+                    bag=bag, created=created)
+
+
+def _holds_no_messages(bag: Path) -> bool:
+    """
+    Tell whether a bag directory holds only what a recorder writes before any message.
+
+    :param bag: the bag directory.
+    :return: True when it is empty, or holds only its metadata (0 messages) and MCAP storage.
+    """
+    import yaml
+
+    entries = list(bag.iterdir())
+    if any(not entry.is_file() or not (entry.name == BAG_METADATA_FILE
+                                       or entry.name.endswith(BAG_STORAGE_SUFFIX))
+           for entry in entries):
+        return False
+    metadata = bag / BAG_METADATA_FILE
+    if not metadata.exists():
+        return not entries   # storage without metadata: a writer that never closed
+    try:
+        info = yaml.safe_load(metadata.read_text(encoding='utf-8'))
+        return info['rosbag2_bagfile_information']['message_count'] == 0
+    except (OSError, yaml.YAMLError, KeyError, TypeError):
+        return False
+
+
+def discard_unrun_bag(checked: RunInput) -> bool:
+    """
+    Remove what a run that never started left: its empty bag and the parents the check made.
+
+    :param checked: the run's checked input (the bag did not exist before it).
+    :return: whether nothing is left (False: the bag holds messages, or cannot be removed).
+    """
+    bag = checked.bag
+    try:
+        if bag.is_dir():
+            if not _holds_no_messages(bag):
+                return False
+            for entry in bag.iterdir():
+                entry.unlink()
+            bag.rmdir()
+    except OSError:
+        return False
+    for parent in checked.created:  # deepest first
+        try:
+            parent.rmdir()
+        except OSError:  # not empty (e.g. esd launch's log directory beside the bag)
+            break
+    return True
 
 
 def default_bag_path(scenario_name: str, *, root: Path = DEFAULT_BAG_ROOT) -> Path:
     """
     Choose the default bag directory of a run.
 
-    :param scenario_name: the scenario's name.
+    :param scenario_name: the scenario's name (a file-name-safe word, see
+        :data:`esd_ros.model.scenario.NAME_PATTERN`).
     :param root: where run bags go.
     :return: ``bags/<scenario>-<UTC timestamp>`` (with a suffix if that exists already).
+    :raises ValueError: for a name that would put the bag anywhere but directly under ``root``.
     """
+    from esd_ros.model.scenario import NAME_PATTERN
+
+    if not NAME_PATTERN.fullmatch(scenario_name):
+        raise ValueError(f'scenario name {scenario_name[:MAX_ARGUMENT_QUOTE]!r} is no file name')
     stamp = dt.datetime.now(dt.UTC).strftime('%Y%m%dT%H%M%SZ')
     path = root / f'{scenario_name}-{stamp}'
     suffix = 1
@@ -131,11 +307,14 @@ def print_verdict(report: Any, bag: Path, *, interrupted: bool, stopped: str) ->
     """
     Print a run's verification table and bag path; return the run's exit status.
 
+    The table ends with the verdict line `esd verify` prints (verdict and reasons).
+
     :param report: the VerificationReport of the bag.
     :param bag: the bag directory.
     :param interrupted: whether SIGINT/SIGTERM ended the run.
     :param stopped: what the interrupted message says was done.
-    :return: 130 when interrupted, else the verdict's 0 safe / 1 unsafe.
+    :return: 130 when interrupted, else the verdict's status as `esd verify` returns it (0 SAFE,
+        1 UNSAFE, 4 INCOMPLETE, 5 UNVERIFIABLE, 6 TASK_NOT_DONE).
     """
     from esd_ros.verify import format_report
 
@@ -160,12 +339,14 @@ def add_run_arguments(parser: argparse.ArgumentParser, *, default_mode: str) -> 
     parser.add_argument('--mode', choices=['lockstep', 'realtime'], default=default_mode,
                         help='lockstep: simulated time, the plant steps on each command; '
                         f'realtime: wall-clock timers, as on a robot (default {default_mode})')
-    parser.add_argument('--duration', type=positive_float, default=None,
+    parser.add_argument('--duration', type=number, default=None,
                         help='run length in s (realtime: wall time; lockstep: simulated); '
                         "default: the scenario's, or path time + 2 s")
-    parser.add_argument('--alpha', type=positive_float, default=None,
-                        help="CBF gain in 1/s (default: the scenario's)")
+    parser.add_argument('--alpha', type=number, default=None,
+                        help="CBF gain in 1/s (default: the scenario's; at most "
+                        'esd_ros.model.bounds.alpha_limit at the rate)')
     parser.add_argument('--bag', default=None,
                         help='output bag directory (default: bags/<scenario>-<UTC timestamp>)')
-    parser.add_argument('--rate', type=positive_float, default=1000.0,
-                        help='plant rate in Hz (default 1000)')
+    parser.add_argument('--rate', type=number, default=1000.0,
+                        help='plant rate in Hz (default 1000; within esd_ros.model.bounds, a '
+                        'whole-nanosecond period)')

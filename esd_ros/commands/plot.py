@@ -52,7 +52,9 @@ def register(commands: argparse._SubParsersAction) -> None:
         '3-D, with the reference, tumors, margins, marking points (safe blue, unsafe red) and '
         'the depth shell; (b) h per constraint over time; (c) desired, safe and current '
         'velocity. Several bags of one scenario overlay (e.g. an alpha sweep); the velocity '
-        'panel shows the first. Exit 0 written, 2 unreadable bag or unwritable output.',
+        'panel shows the first. Exit 0 written; 2 (one line on stderr) for a bag that is '
+        'unreadable, truncated, without /scenario or /ee_pose, or with non-finite or implausible '
+        'tip positions, or an unwritable output.',
     )
     plot.add_argument('bags', nargs='+', metavar='BAG', help='rosbag2 MCAP directories')
     plot.add_argument('-o', '--output', default=None,

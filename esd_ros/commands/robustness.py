@@ -26,11 +26,16 @@ from esd_ros.commands.common import (
     EXIT_BAD_INPUT,
     EXIT_SAFE,
     EXIT_UNSAFE,
+    duration_problem,
     error,
-    positive_float,
+    number,
+    one_line,
 )
 
 DEFAULT_SEEDS = 20
+MAX_SEEDS = 100_000        # runs of one study (each a few seconds of pure-numpy loop)
+MAX_SEED = 2**32 - 1       # the last seed a study may use
+MAX_JOBS = 64              # worker processes
 NOMINAL = 'nominal filter'
 ROBUST = 'robust (ISSf margin)'
 
@@ -56,6 +61,38 @@ def tip_velocity_error_bound(scenario: object, spec: object, kd: np.ndarray) -> 
     )
 
 
+def _argument_problem(args: argparse.Namespace) -> str | None:
+    """
+    Check the study's numbers before anything runs.
+
+    :param args: the parsed arguments.
+    :return: None when usable, else the one-line message naming the argument.
+    """
+    import math
+
+    from esd_ros.model.bounds import MAX_SPEED_M_S
+
+    if not 1 <= args.seeds <= MAX_SEEDS:
+        return f'--seeds: must be in 1..{MAX_SEEDS}, got {args.seeds}'
+    if not 0 <= args.first_seed <= MAX_SEED - args.seeds + 1:
+        return (f'--first-seed: must be in 0..{MAX_SEED - args.seeds + 1} (seeds up to '
+                f'{MAX_SEED}), got {args.first_seed}')
+    if not 1 <= args.jobs <= MAX_JOBS:
+        return f'--jobs: must be in 1..{MAX_JOBS}, got {args.jobs}'
+    if args.duration is not None:
+        problem = duration_problem(args.duration)
+        if problem is not None:
+            return f'--duration: {problem}'
+    if args.margin is not None and not (math.isfinite(args.margin)
+                                        and 0.0 <= args.margin <= MAX_SPEED_M_S):
+        return (f'--margin: must be in 0..{MAX_SPEED_M_S:g} m/s (a velocity margin beyond the '
+                f'fastest reference leaves nothing to do), got {args.margin:g}')
+    if args.issf_epsilon is not None and not (math.isfinite(args.issf_epsilon)
+                                              and args.issf_epsilon > 0.0):
+        return f'--issf-epsilon: must be a finite number > 0, got {args.issf_epsilon:g}'
+    return None
+
+
 def command_robustness(args: argparse.Namespace) -> int:
     """Run the Monte Carlo study and print its table."""
     from esd_ros.model.controller import DEFAULT_KD
@@ -71,10 +108,14 @@ def command_robustness(args: argparse.Namespace) -> int:
         summarize_variants,
     )
 
+    problem = _argument_problem(args)
+    if problem is not None:
+        error(problem)
+        return EXIT_BAD_INPUT
     try:
         spec = parse_disturbance(args.disturbance)
     except DisturbanceSpecError as err:
-        error(f'--disturbance: {err}')
+        error(f'--disturbance: {one_line(err)}')
         return EXIT_BAD_INPUT
     config = SimConfig(duration=args.duration, disturbance=spec)
     seeds = range(args.first_seed, args.first_seed + args.seeds)
@@ -163,14 +204,14 @@ def register(commands: argparse._SubParsersAction) -> None:
     parser.add_argument('--disturbance', default='none',
                         help='disturbance SPEC (see esd_ros/model/disturbance.py), e.g. '
                         "'torque=random:2e-5,2e-8,5e-9@5'")
-    parser.add_argument('--duration', type=positive_float, default=None,
+    parser.add_argument('--duration', type=number, default=None,
                         help="run length in s (default: the scenario's)")
-    parser.add_argument('--margin', type=float, default=None,
+    parser.add_argument('--margin', type=number, default=None,
                         help='robust variant: disturbance margin in m/s (default: the stated '
                         'e_max)')
-    parser.add_argument('--issf-epsilon', type=positive_float, default=None,
+    parser.add_argument('--issf-epsilon', type=number, default=None,
                         help='robust variant: also the ISSf term ||grad h||^2 / epsilon')
-    parser.add_argument('--jobs', type=int, default=os.cpu_count() or 1,
+    parser.add_argument('--jobs', type=int, default=min(os.cpu_count() or 1, MAX_JOBS),
                         help='worker processes (default: the number of cores)')
     parser.add_argument('--json', action='store_true', help='print one JSON object')
     parser.set_defaults(handler=command_robustness)

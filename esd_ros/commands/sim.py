@@ -10,7 +10,9 @@ from esd_ros.commands.common import (
     BadRunInput,
     add_run_arguments,
     check_run_input,
+    discard_unrun_bag,
     error,
+    one_line,
     print_verdict,
 )
 
@@ -24,7 +26,7 @@ def command_sim(args: argparse.Namespace) -> int:
     try:
         disturbance = parse_disturbance(args.disturbance)
     except DisturbanceSpecError as err:
-        error(f'--disturbance: {err}')
+        error(f'--disturbance: {one_line(err)}')
         return EXIT_BAD_INPUT
     try:
         checked = check_run_input(args)
@@ -48,7 +50,15 @@ def command_sim(args: argparse.Namespace) -> int:
         if not disturbance.is_zero else {},
     )
     try:
-        with InProcessGraph(options) as graph:
+        graph = InProcessGraph(options)
+    except Exception as err:  # noqa: BLE001 - whatever a node refuses before the run is input
+        # Nothing ran: no traceback, no bag (the recorder, built first, has recorded nothing).
+        left = '' if discard_unrun_bag(checked) else f' (bag left: {bag})'
+        error(f'a node refused the run before it started: {type(err).__name__}: '
+              f'{one_line(err)}{left}')
+        return EXIT_BAD_INPUT
+    try:
+        with graph:
             result = graph.run()
     except GraphError as err:
         error(f'the graph failed: {err} (bag so far: {bag})')
@@ -88,7 +98,8 @@ def register(commands: argparse._SubParsersAction) -> None:
         'sim', help='run the whole node graph in one process, record the bag, print the verdict',
         description='Run planner, safety_filter, velocity_controller, endoscope_plant and '
         'recorder in one process, record every topic to MCAP, verify the bag. '
-        'Exit 0 safe, 1 unsafe, 2 bad input, 3 the graph failed.',
+        "Exit: the verdict's status as `esd verify` gives it (0 SAFE, 1 UNSAFE, 4 INCOMPLETE, "
+        '5 UNVERIFIABLE, 6 TASK_NOT_DONE), 2 bad input, 3 the graph failed, 130 interrupted.',
     )
     add_run_arguments(sim, default_mode='lockstep')
     sim.add_argument('--executor', choices=['events', 'single'], default='events',

@@ -14,8 +14,12 @@ from esd_ros.commands.common import (
     EXIT_SAFE,
     EXIT_UNSAFE,
     default_bag_path,
+    duration_problem,
     error,
-    positive_float,
+    number,
+    one_line,
+    path_problem,
+    rate_problem,
 )
 
 DEFAULT_SWEEP_ROOT = Path('bags')
@@ -26,6 +30,9 @@ ALPHA_FIGURE_FILE = 'sweep-alpha.png'
 DIP_FIGURE_FILE = 'sweep-dip.png'
 # Recorded like `esd sim` but zstd-compressed: a sweep writes many full-rate bags.
 SWEEP_RECORDER_PARAMETERS = {'recorder': {'compression': 'zstd'}}
+# Each run has its own DDS domain id, distinct from the parent's: 0..101 leaves 101 of them.
+MAX_RUNS = 101
+MAX_JOBS = 64  # processes at a time (each a whole graph); more only thrash the cores
 
 
 def positive_int(text: str) -> int:
@@ -55,10 +62,46 @@ def bag_name(alpha: float) -> str:
     return f'alpha-{alpha:g}'
 
 
+def _argument_problem(args: argparse.Namespace, alphas: list[float]) -> str | None:
+    """
+    Check a sweep's numbers and paths against the run bounds before anything is made.
+
+    :param args: the parsed arguments.
+    :param alphas: the distinct alphas, in order.
+    :return: None when every argument is usable, else the one-line message.
+    """
+    from esd_ros.model.bounds import check_alpha
+
+    problem = rate_problem(args.rate)
+    if problem is not None:
+        return f'--rate: {problem}'
+    if args.duration is not None:
+        problem = duration_problem(args.duration)
+        if problem is not None:
+            return f'--duration: {problem}'
+    if len(alphas) > MAX_RUNS:
+        return f'--alpha: at most {MAX_RUNS} values (one DDS domain each), got {len(alphas)}'
+    names: dict[str, float] = {}
+    for alpha in alphas:
+        problem = check_alpha(alpha, args.rate)
+        if problem is not None:
+            return f'--alpha: {problem}'
+        if bag_name(alpha) in names:
+            return (f'--alpha: {alpha!r} and {names[bag_name(alpha)]!r} would share the bag '
+                    f'{bag_name(alpha)} (give them as distinct to 6 significant digits)')
+        names[bag_name(alpha)] = alpha
+    if args.jobs is not None and args.jobs > MAX_JOBS:
+        return f'--jobs: at most {MAX_JOBS}, got {args.jobs}'
+    for option, value in (('--out', args.out), ('--output', args.output)):
+        problem = None if value is None else path_problem(value)
+        if problem is not None:
+            return f'{option}: {problem}'
+    return None
+
+
 def command_sweep(args: argparse.Namespace) -> int:
     """Run the sweep, print the table, write the bags, the JSON and the figures."""
     from esd_ros.model.planner import CutPlanner
-    from esd_ros.model.robot import EndoscopeRobot, UnreachableError
     from esd_ros.model.scenario import ScenarioError, load_scenario, resolve_scenario_path
     from esd_ros.model.timebase import period_ns, tick_count
     from esd_ros.sweep import (
@@ -72,23 +115,28 @@ def command_sweep(args: argparse.Namespace) -> int:
     )
 
     alphas = list(dict.fromkeys(args.alpha))  # repeated values run once
+    problem = _argument_problem(args, alphas)
+    if problem is not None:
+        error(problem)
+        return EXIT_BAD_INPUT
     try:
         scenario = load_scenario(args.scenario)
         for alpha in alphas:
             scenario.with_overrides(alpha=alpha, duration=args.duration)
-        EndoscopeRobot().inverse_kinematics(scenario.start)
     except ScenarioError as err:
         error(str(err))
         return EXIT_BAD_INPUT
-    except UnreachableError as err:
-        error(f'{scenario.source}: start: not reachable by the endoscope: {err}')
-        return EXIT_BAD_INPUT
     out = Path(args.out) if args.out else default_bag_path(f'sweep-{scenario.name}',
                                                            root=DEFAULT_SWEEP_ROOT)
-    if out.exists() and any(out.iterdir()):
-        error(f'{out}: the sweep directory exists and is not empty (choose another --out)')
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        error(f'{out}: the sweep directory exists and is not an empty directory (choose another '
+              '--out)')
         return EXIT_BAD_INPUT
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        error(f'{out}: cannot create the sweep directory: {one_line(err)}')
+        return EXIT_BAD_INPUT
     figure_path = Path(args.output) if args.output else out / OVERLAY_FILE
 
     scenario_file = str(resolve_scenario_path(args.scenario))
@@ -102,7 +150,7 @@ def command_sweep(args: argparse.Namespace) -> int:
     ]
     run_s = args.duration if args.duration is not None else CutPlanner(scenario).duration
     ticks = tick_count(run_s, period_ns(args.rate)) + 1
-    processes = args.jobs or min(len(jobs), os.cpu_count() or 1)
+    processes = min(args.jobs, len(jobs)) if args.jobs else min(len(jobs), os.cpu_count() or 1)
     progress = ProgressLine(f'sweep {scenario.name}', [ticks] * len(jobs))
     try:
         rows = run_sweep(jobs, processes=processes, progress=progress)
@@ -182,13 +230,14 @@ def register(commands: argparse._SubParsersAction) -> None:
         'input, 3 a run failed, 130 interrupted.',
     )
     sweep.add_argument('scenario', help='scenario file or bundled name (scenario1..scenario4)')
-    sweep.add_argument('--alpha', type=positive_float, nargs='+', required=True,
-                       metavar='A', help='CBF gains to run (1/s)')
+    sweep.add_argument('--alpha', type=number, nargs='+', required=True,
+                       metavar='A', help='CBF gains to run (1/s; each at most '
+                       'esd_ros.model.bounds.alpha_limit at the rate)')
     sweep.add_argument('--jobs', type=positive_int, default=None,
                        help='runs at a time (default: min(runs, CPU count))')
-    sweep.add_argument('--duration', type=positive_float, default=None,
+    sweep.add_argument('--duration', type=number, default=None,
                        help="run length in s (default: the scenario's)")
-    sweep.add_argument('--rate', type=positive_float, default=1000.0,
+    sweep.add_argument('--rate', type=number, default=1000.0,
                        help='plant rate in Hz (default 1000)')
     sweep.add_argument('--out', default=None,
                        help='directory for the bags, table and figures '

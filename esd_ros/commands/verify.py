@@ -19,7 +19,8 @@ def command_verify(args: argparse.Namespace) -> int:
         report = verify_bag(Path(args.bag), scenario=scenario)
     except (BagReadError, ScenarioError) as err:
         if args.json:
-            print(json.dumps({'source': args.bag, 'error': str(err), 'verdict': 'UNREADABLE'}))
+            print(json.dumps({'source': args.bag, 'error': str(err), 'verdict': 'UNREADABLE',
+                              'exit_code': EXIT_BAD_INPUT, 'reasons': [str(err)]}))
         else:
             error(str(err))
         return EXIT_BAD_INPUT
@@ -41,12 +42,17 @@ def register(commands: argparse._SubParsersAction) -> None:
         description='Offline verification from the bag alone (scenario from /scenario, tip from '
         '/ee_pose header stamps; every other topic is used when present): safety, the CBF '
         'condition, the velocity loop rate lambda vs alpha, the cut, filter activity, '
-        'completeness. A truncated bag (writer killed) is read up to the cut and judged. '
-        'Exit 0 safe, 1 unsafe, 2 unreadable.',
+        "completeness, the bag's CRCs. A truncated bag (writer killed) is read up to the cut "
+        'and judged. The verdict is the strictest that applies. Exit 0 SAFE; 1 UNSAFE (a '
+        'judged sample violates h >= -1e-6 m); 2 unreadable; 4 INCOMPLETE (truncated, or the '
+        '/ee_pose samples do not cover the run: start, end, gaps); 5 UNVERIFIABLE (non-finite '
+        'or implausible samples, a CRC mismatch, conflicting scenarios); 6 TASK_NOT_DONE (safe, '
+        'but the tip never moved or the cut was not made).',
     )
     verify.add_argument('bag', help='rosbag2 MCAP directory (closed or not) or a .mcap file')
     verify.add_argument('--json', action='store_true', help='print one JSON object')
     verify.add_argument('--scenario', metavar='FILE', default=None,
-                        help="judge against this scenario file (or bundled name) instead of "
-                        "the bag's /scenario")
+                        help='judge against this scenario file (or bundled name); when it '
+                        "differs from the bag's /scenario the run is judged against both and "
+                        'the verdict is at least UNVERIFIABLE')
     verify.set_defaults(handler=command_verify)

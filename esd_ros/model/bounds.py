@@ -186,7 +186,9 @@ def stable_gains(kd: Sequence[float], rate_hz: float) -> tuple[float, float, flo
 # hostile file (an alias bomb, a deep nest) from taking memory or the stack.
 MAX_SCENARIO_FILE_BYTES = 1 << 20   # 1 MiB
 MAX_YAML_DEPTH = 32                 # nesting levels (the schema needs 8)
-MAX_YAML_NODES = 100_000            # nodes after alias expansion (16 tumors x 720 points ~ 46k)
+# Nodes after alias expansion: PyYAML composes ~15k nodes/s, so a refused document costs < 2 s
+# (a bundled scenario has ~100 nodes; 2,000 explicit marking points fit).
+MAX_YAML_NODES = 20_000
 # Geometry: every coordinate within +-this of the base frame's origin (the tip reaches at most
 # d1 + l1 + l2 + lend = 0.09 m along z), and every length (margin, clearance, shell) below it.
 WORKSPACE_HALF_WIDTH_M = 0.1

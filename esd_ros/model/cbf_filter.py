@@ -12,21 +12,21 @@ keeps h >= -epsilon ||d||_inf^2 / (4 alpha); with ||grad h|| = 1 (every barrier 
 a constant 1/epsilon m/s of extra clearance rate. ``disturbance_margin`` (delta, m/s) makes the
 constraint robust to any velocity disturbance ||d|| <= delta: grad h . (v + d) >= -alpha h still.
 
-Two solvers (:class:`SolverKind`), both followed by the same independent constraint check:
+The QP is solved by a chain of backends (:mod:`esd_ros.model.qp_backends`): the one named by
+``solver`` (:class:`SolverKind`, or a plug-in's name), then its fallbacks
+(:data:`~esd_ros.model.qp_backends.FALLBACKS`). Every answer goes through the same independent
+constraint check; a backend with no answer, or whose answer fails the check, passes the problem
+to the next one. By default:
 
 - ``EXACT`` (default): :mod:`esd_ros.model.qp_exact`, a closed-form dual active-set method on
   Python floats, whose every answer carries a KKT certificate; when it has none (infeasible or
   numerically degenerate problems) or its answer fails the check, OSQP answers instead.
 - ``OSQP``: OSQP, then the answer is refined to the exact solution of the active set OSQP found
-  (a KKT point, hence the unique optimum).
+  (a KKT point, hence the unique optimum). No fallback.
+- ``QUADPROG``: the quadprog package (optional), its answer certified. No fallback.
 
 Whatever goes wrong, the output is a finite velocity: either one that satisfies every active
 constraint or zero (hold).
-
-OSQP runs in the scaled variable ``z = v / velocity_scale``, cold-started from the same rho every
-tick (so the output depends on the current inputs only), without polishing. When
-it stops unconverged (iteration limit, typical of degenerate corners where several h ~ 0), its
-iterate is still used to guess the active set, but only a certified refinement is returned.
 
 Nothing here depends on ROS.
 """
@@ -35,99 +35,22 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 import enum
-import itertools
 import math
 import numbers
 import time
 from typing import Any
 
 import numpy as np
-import osqp
-import scipy.sparse as sparse
 
-from esd_ros.model.qp_exact import QpStatus, solve_validated
+from esd_ros.model.qp_backends import NoAnswer, SolverId, SolverKind, build_chain
 
 SPACE_DIM = 3  # the velocity is a 3-D Cartesian vector
 DEFAULT_VELOCITY_SCALE = 1e-3  # m/s: the controller works at mm/s
 DEFAULT_CHECK_TOLERANCE = 1e-9  # m/s: slack allowed by the independent constraint check
 
-# OSQP settings, in the scaled variable z = v / velocity_scale where |z| ~ 1.
-OSQP_EPS_ABS = 1e-8
-OSQP_EPS_REL = 1e-8
-# One ADMM iteration of this 3-variable problem costs ~0.14 us: 1000 iterations bound the solve
-# at ~150 us, well inside a 1 ms tick. Well-posed problems converge in ~50; the rest are
-# degenerate corners (several h ~ 0) that the exact refinement below finishes anyway.
-OSQP_MAX_ITER = 1000
-# Cold start every tick: after a constraint switch or an infeasible tick the previous iterate is
-# a poor (or divergent) start; measured, cold starts need no more iterations than warm ones.
-OSQP_WARM_STARTING = False
-# Rho adaptation every fixed number of iterations (OSQP_ADAPTIVE_RHO_UPDATE_ITERATIONS = 1, not
-# exported by the Python bindings). It is the 1.1.3 default, but OSQP also offers a time-based
-# mode (0.6 used it by default), which would make the output depend on CPU load.
-OSQP_ADAPTIVE_RHO_ITERATIONS = 1
-OSQP_ADAPTIVE_RHO_INTERVAL = 25
-# Initial ADMM step (the OSQP default), restored before every solve: the adapted rho persists
-# between solves, which made ~1 in 1500 near-infeasible outcomes depend on the filter's history.
-# Restoring it (~3 us) makes the output a function of the current inputs and alpha only, so a
-# logged tick replays offline exactly.
-OSQP_RHO = 0.1
-# Polishing off: in OSQP 1.1.3 it prints 'Polishing not needed' to stdout even with
-# verbose=False, and the exact refinement below does its job better anyway.
-OSQP_POLISHING = False
-
-# Active-set identification from the OSQP answer (scaled units, |z| ~ 1). OSQP's dual of a row
-# whose lower bound is active is <= 0; a row is also taken as active when its residual is tiny.
-DUAL_ACTIVE_THRESHOLD = 1e-6
-RESIDUAL_ACTIVE_THRESHOLD = 1e-6
-# Second try when OSQP stopped unconverged and nothing above certified: its iterate can still be
-# ~1e-5 off in degenerate corners (three rows tight at once, one of them duplicated), so rows
-# within this residual are tried as well. Only reached where the filter used to hold.
-UNCONVERGED_RESIDUAL_ACTIVE_THRESHOLD = 1e-3
-# Acceptance of the refined (exact) solution, relative to the largest of velocity_scale and the
-# velocities involved: multipliers and constraint residuals may be this negative from rounding
-# alone (near-degenerate states can have answers 1e4 times the desired speed).
-REFINE_TOLERANCE = 1e-10
-# Largest set of seemingly tight rows whose subsets (of up to 3 rows) are tried one by one when
-# the direct refinement fails: 6 rows give at most 41 small solves, ~0.2 ms.
-MAX_ENUMERATED_ROWS = 6
 # Inputs beyond this magnitude (SI units) are rejected like NaN: no real tip position, speed or
 # gradient comes near it, and the bound keeps every product below float overflow.
 MAX_INPUT_MAGNITUDE = 1e12
-
-# OSQP stopped before meeting its tolerances, without detecting infeasibility. Its iterate still
-# names the active set in the degenerate corners where ADMM converges slowly.
-_UNCONVERGED_STATUSES = frozenset(
-    (
-        osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
-        osqp.SolverStatus.OSQP_MAX_ITER_REACHED,
-        osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED,
-    )
-)
-
-
-class SolverKind(enum.Enum):
-    """Which QP solver answers the filter's problem."""
-
-    EXACT = 'exact'  # closed-form dual active set (qp_exact); OSQP when it has no certificate
-    OSQP = 'osqp'  # OSQP plus exact refinement of its active set (the general path)
-
-    @classmethod
-    def parse(cls, value: SolverKind | str) -> SolverKind:
-        """
-        Return the solver kind named by a value.
-
-        :param value: A :class:`SolverKind` or its name ('exact', 'osqp').
-        :return: The kind.
-        :raises ValueError: Naming the accepted values.
-        """
-        if isinstance(value, cls):
-            return value
-        try:
-            return cls(value)
-        except ValueError as err:
-            accepted = ', '.join(kind.value for kind in cls)
-            raise ValueError(f'solver must be one of {accepted}, got {value!r}') from err
-
 
 # The default of the filter, the safety_filter node and the pure-numpy sim (one place).
 DEFAULT_SOLVER = SolverKind.EXACT
@@ -156,15 +79,16 @@ class FilterResult:
         is ``INVALID_INPUT``.
     :param solve_time_s: Wall time spent solving (and refining or cross-checking) the QP this
         call, s; 0.0 when the solver was not called.
-    :param solver: The solver whose answer was returned (for a hold: the last one asked);
-        ``None`` when no solver was called (``NOMINAL``, ``INVALID_INPUT``).
+    :param solver: The solver whose answer was returned (for a hold: the last one asked): its
+        :class:`SolverKind`, or the name of a backend that is not built in; ``None`` when no
+        solver was called (``NOMINAL``, ``INVALID_INPUT``).
     """
 
     safe_velocity: np.ndarray
     status: FilterStatus
     constraint_slack: np.ndarray
     solve_time_s: float
-    solver: SolverKind | None = None
+    solver: SolverId | None = None
 
 
 _new_object = object.__new__
@@ -175,7 +99,7 @@ def _make_result(
     status: FilterStatus,
     constraint_slack: np.ndarray,
     solve_time_s: float,
-    solver: SolverKind | None,
+    solver: SolverId | None,
 ) -> FilterResult:
     """
     Build a :class:`FilterResult` without the frozen dataclass ``__init__``.
@@ -203,10 +127,10 @@ class CbfSafetyFilter:
     """
     Minimum-deviation velocity filter for a fixed number of barrier constraints.
 
-    The OSQP problem is set up once (also for the exact solver, whose fallback it is) with the
-    dense m x 3 pattern of the constraint matrix; each call only updates the cost vector, the
-    lower bounds and the matrix values. Rows that are not active get infinite bounds and zero
-    coefficients. The exact solver allocates nothing beyond a few small Python lists.
+    The backends of the chain (the solver and its fallbacks) are created and set up once, here;
+    OSQP's problem (also for the exact solver, whose fallback it is) is set up with the dense
+    m x 3 pattern of the constraint matrix and only updated each call. The filter only talks to
+    them through :class:`esd_ros.model.qp_backends.QpBackend`.
     """
 
     def __init__(
@@ -226,16 +150,20 @@ class CbfSafetyFilter:
         :param num_constraints: Number of barrier rows ``m`` (>= 0), fixed for this filter.
         :param alpha: Class-K gain of ``-alpha h``, 1/s, finite and > 0.
         :param velocity_scale: Typical speed, m/s; the QP is solved in ``v / velocity_scale`` so
-            that OSQP's tolerances are relative to it (and it floors the exact solver's).
+            that OSQP's and quadprog's tolerances are relative to it (and it floors the exact
+            solver's).
         :param check_tolerance: Violation allowed by the final constraint check, m/s, >= 0.
-        :param solver: ``SolverKind.EXACT`` (default; OSQP when it has no certified answer) or
-            ``SolverKind.OSQP``, or their names.
+        :param solver: The backend asked first: ``SolverKind.EXACT`` (default; OSQP when it has
+            no certified answer), ``SolverKind.OSQP`` or ``SolverKind.QUADPROG``, their names, or
+            the name of a backend registered in ``qp_backends.BACKENDS`` or as a plug-in. Its
+            fallbacks are ``qp_backends.FALLBACKS[name]`` as it stands now.
         :param issf_epsilon: ISSf gain epsilon, s/m (= (m/s)^-1), > 0: adds
             ``||grad h||^2 / epsilon`` (m/s) to every bound. ``None`` or ``inf``: off.
         :param disturbance_margin: Bound delta of a velocity disturbance, m/s, finite and >= 0:
             adds ``||grad h|| delta`` to every bound. 0: off.
         :raises TypeError: If ``num_constraints`` is not an integer.
-        :raises ValueError: If a parameter is out of range.
+        :raises ValueError: If a parameter is out of range, or the solver (or a fallback) is
+            unknown or the solver is not available here (e.g. quadprog not installed).
         """
         if isinstance(num_constraints, bool) or not isinstance(num_constraints, numbers.Integral):
             raise TypeError(f'num_constraints must be an integer, got {num_constraints!r}')
@@ -249,7 +177,6 @@ class CbfSafetyFilter:
             check_tolerance < 0
         ):
             raise ValueError(f'check_tolerance must be finite and >= 0, got {check_tolerance!r}')
-        self._solver_kind = SolverKind.parse(solver)
         if issf_epsilon is not None and (
             not _is_real(issf_epsilon) or not issf_epsilon > 0  # NaN fails too
         ):
@@ -263,28 +190,17 @@ class CbfSafetyFilter:
         self._m = int(num_constraints)
         self._alpha = 0.0
         self.alpha = alpha
-        self._scale = float(velocity_scale)
+        # Every backend of the chain, set up for m rows: (the id results carry, backend).
+        self._chain = build_chain(solver, self._m, float(velocity_scale))
+        self._solver_kind = self._chain[0][0]
         self._check_tolerance = float(check_tolerance)
         self._issf_epsilon = None if issf_epsilon is None else float(issf_epsilon)
         # 1/epsilon, m/s per unit ||grad h||^2; 0.0 (off) for None and inf.
         self._issf_gain = 0.0 if self._issf_epsilon is None else 1.0 / self._issf_epsilon
         self._disturbance_margin = float(disturbance_margin)
         self._robust = self._issf_gain > 0.0 or self._disturbance_margin > 0.0
-        self._answered_by: SolverKind | None = None
-
-        m = self._m
         self._zero_velocity = np.zeros(SPACE_DIM)
-        self._nan_slack = np.full(m, np.nan)
-        # Work buffers, reused every call.
-        self._q = np.zeros(SPACE_DIM)
-        self._lower = np.empty(m)
-        self._ax = np.zeros(SPACE_DIM * m)
-        # Column-major (CSC) view of the data: _ax_by_column[j, i] is A[i, j].
-        self._ax_by_column = self._ax.reshape(SPACE_DIM, m)
-        self._solver: osqp.OSQP | None = None
-        self._infinity = math.inf
-        if m > 0:
-            self._solver = self._setup_solver(m)
+        self._nan_slack = np.full(self._m, np.nan)
 
     @property
     def num_constraints(self) -> int:
@@ -292,9 +208,14 @@ class CbfSafetyFilter:
         return self._m
 
     @property
-    def solver(self) -> SolverKind:
-        """:return: The solver asked first."""
+    def solver(self) -> SolverId:
+        """:return: The solver asked first (a :class:`SolverKind` for the built-in ones)."""
         return self._solver_kind
+
+    @property
+    def solver_chain(self) -> tuple[SolverId, ...]:
+        """:return: Every solver in the order asked: the first, then its available fallbacks."""
+        return tuple(solver for solver, _ in self._chain)
 
     @property
     def issf_epsilon(self) -> float | None:
@@ -366,24 +287,25 @@ class CbfSafetyFilter:
             return _make_result(desired_array.copy(), FilterStatus.NOMINAL, slack, 0.0, None)
         bound = bound_array.tolist()
 
+        # The chain: the first answer that passes the independent check is returned; no answer
+        # or a failed check (e.g. a certified exact answer, not seen in testing) passes the
+        # problem on. The hold's status says what the last backend asked did.
         start = time.perf_counter()
-        self._answered_by = None
-        velocity = self._solve(desired, bound, gradients, mask, rows, largest_gradient)
-        checked = None if velocity is None else self._checked_slack(
-            velocity, gradient_array, bound_array, mask_array, rows)
-        if checked is None and self._answered_by is SolverKind.EXACT:
-            # A certified exact answer failed the independent check (not seen in testing): the
-            # general path gets the problem.
-            self._answered_by = SolverKind.OSQP
-            velocity = self._solve_osqp(desired, bound, gradients, mask)
-            checked = None if velocity is None else self._checked_slack(
-                velocity, gradient_array, bound_array, mask_array, rows)
+        answered_by = None
+        status = FilterStatus.HOLD_INFEASIBLE
+        for answered_by, backend in self._chain:
+            velocity = backend.solve(desired, bound, gradients, mask, rows, largest_gradient)
+            if isinstance(velocity, NoAnswer):
+                status = FilterStatus.HOLD_INFEASIBLE
+                continue
+            checked = self._checked_slack(velocity, gradient_array, bound_array, mask_array, rows)
+            if checked is not None:
+                solve_time = time.perf_counter() - start
+                return _make_result(velocity, FilterStatus.ACTIVE, checked, solve_time,
+                                    answered_by)
+            status = FilterStatus.HOLD_CHECK_FAILED
         solve_time = time.perf_counter() - start
-        if velocity is None:
-            return self._hold(FilterStatus.HOLD_INFEASIBLE, bound, mask, solve_time)
-        if checked is None:
-            return self._hold(FilterStatus.HOLD_CHECK_FAILED, bound, mask, solve_time)
-        return _make_result(velocity, FilterStatus.ACTIVE, checked, solve_time, self._answered_by)
+        return self._hold(status, bound, mask, solve_time, answered_by)
 
     def _bounds(self, values: np.ndarray, gradients: np.ndarray) -> np.ndarray:
         """
@@ -435,233 +357,9 @@ class CbfSafetyFilter:
             return None
         return slack
 
-    def _setup_solver(self, m: int) -> osqp.OSQP:
-        """
-        Create the OSQP problem ``min 1/2 |z|^2 - z_d . z  s.t.  l <= A z <= inf``.
-
-        :param m: Number of constraint rows, > 0.
-        :return: The solver, with every row unbounded until the first update.
-        """
-        cost = sparse.identity(SPACE_DIM, format='csc', dtype=np.float64)
-        # Built from (data, indices, indptr) with nonzero placeholders: converting a dense array
-        # would drop zero entries, and later Ax updates must find all m * 3 entries stored.
-        row_indices = np.tile(np.arange(m, dtype=np.int64), SPACE_DIM)
-        column_starts = np.arange(0, SPACE_DIM * m + 1, m, dtype=np.int64)
-        matrix = sparse.csc_matrix(
-            (np.ones(SPACE_DIM * m), row_indices, column_starts), shape=(m, SPACE_DIM)
-        )
-        solver = osqp.OSQP()
-        infinity = solver.constant('OSQP_INFTY')  # bounds at or beyond it mean "no bound"
-        self._infinity = infinity
-        solver.setup(
-            cost,
-            np.zeros(SPACE_DIM),
-            matrix,
-            np.full(m, -infinity),
-            np.full(m, infinity),
-            verbose=False,
-            eps_abs=OSQP_EPS_ABS,
-            eps_rel=OSQP_EPS_REL,
-            max_iter=OSQP_MAX_ITER,
-            rho=OSQP_RHO,
-            warm_starting=OSQP_WARM_STARTING,
-            polishing=OSQP_POLISHING,
-            adaptive_rho=OSQP_ADAPTIVE_RHO_ITERATIONS,
-            adaptive_rho_interval=OSQP_ADAPTIVE_RHO_INTERVAL,
-        )
-        return solver
-
-    def _solve(
-        self,
-        desired: list[float],
-        bound: list[float],
-        gradients: list[list[float]],
-        mask: list[bool],
-        rows: list[int] | None,
-        largest_gradient: float,
-    ) -> np.ndarray | None:
-        """
-        Solve the QP with the configured solver (exact first, then OSQP if it has no answer).
-
-        Sets :attr:`_answered_by` to the solver whose answer is returned.
-
-        :param desired: Desired velocity (3 floats), m/s.
-        :param bound: Lower bound of ``grad_i . v`` (m floats), m/s.
-        :param gradients: Constraint gradients, m rows of 3 floats.
-        :param mask: Active rows (m flags).
-        :param rows: ``None`` when every row is active, else the indices of the active rows.
-        :param largest_gradient: An upper bound of ``max |grad_ij|`` over all rows.
-        :return: The velocity (3,), m/s, not yet checked, or ``None`` (infeasible or failed).
-        """
-        if self._solver_kind is SolverKind.EXACT:
-            solution = solve_validated(
-                desired, bound, gradients, rows, self._scale, largest_gradient
-            )
-            if solution.status is QpStatus.SOLVED:
-                self._answered_by = SolverKind.EXACT
-                return np.array(solution.velocity)
-        self._answered_by = SolverKind.OSQP
-        return self._solve_osqp(desired, bound, gradients, mask)
-
-    def _solve_osqp(
-        self,
-        desired_floats: list[float],
-        bound_floats: list[float],
-        gradient_rows: list[list[float]],
-        flags: list[bool],
-    ) -> np.ndarray | None:
-        """
-        Solve the QP with OSQP and refine the answer.
-
-        :param desired_floats: Desired velocity (3 floats), m/s.
-        :param bound_floats: Lower bound of ``grad_i . v`` (m floats), m/s.
-        :param gradient_rows: Constraint gradients, m rows of 3 floats.
-        :param flags: Active rows (m flags).
-        :return: The velocity (3,), m/s, not yet checked: the refined solution if it is a KKT
-            point, else OSQP's answer if OSQP converged; ``None`` if the QP is infeasible or
-            neither is available.
-        """
-        solver = self._solver
-        assert solver is not None  # there is at least one active row when this is called
-        # The general path works on arrays (its cost is the ADMM solve, not these conversions).
-        desired = np.array(desired_floats, dtype=np.float64)
-        bound = np.array(bound_floats, dtype=np.float64)
-        gradients = np.array(gradient_rows, dtype=np.float64).reshape(self._m, SPACE_DIM)
-        mask = np.array(flags, dtype=np.bool_)
-        scale = self._scale
-        np.divide(desired, -scale, out=self._q)
-        np.divide(bound, scale, out=self._lower)
-        self._lower[~mask] = -self._infinity
-        np.copyto(self._ax_by_column, gradients.T)
-        self._ax_by_column[:, ~mask] = 0.0
-        # OSQP 1.1.3 answers an out-of-range update (a bound beyond its infinity, e.g. from an
-        # absurd alpha / velocity_scale) by printing an error and silently keeping the previous
-        # data: the solve would then answer the previous tick's problem. Never hand it such data.
-        infinity = self._infinity
-        if not (np.abs(self._q).max() < infinity and np.abs(self._lower[mask]).max() < infinity):
-            return None
-        try:
-            solver.update_settings(rho=OSQP_RHO)
-            solver.update(q=self._q, l=self._lower, Ax=self._ax)
-            result = solver.solve(raise_error=False)
-        except (ValueError, RuntimeError):
-            return None  # OSQP rejected the data (e.g. overflowed bounds): hold, never raise
-        status = result.info.status_val
-        solved = status == osqp.SolverStatus.OSQP_SOLVED
-        if not (solved or status in _UNCONVERGED_STATUSES):
-            return None  # infeasible, or a solver error
-        z = result.x
-        dual = result.y
-        if not (np.abs(z).max() < np.inf and np.abs(dual).max() < np.inf):
-            return None
-        # An unconverged iterate is only used through the refinement, whose answer carries its
-        # own optimality certificate; the iterate itself is never returned.
-        by_dual = mask & (dual < -DUAL_ACTIVE_THRESHOLD)
-        refined = self._refine(desired, bound, gradients, mask, np.flatnonzero(by_dual))
-        if refined is not None:
-            return refined
-        refined = self._refine_subsets(desired, bound, gradients, mask, z, by_dual,
-                                       RESIDUAL_ACTIVE_THRESHOLD)
-        if refined is not None:
-            return refined
-        if not solved:
-            refined = self._refine_subsets(desired, bound, gradients, mask, z, by_dual,
-                                           UNCONVERGED_RESIDUAL_ACTIVE_THRESHOLD)
-            if refined is not None:
-                return refined
-        return z * scale if solved else None
-
-    def _refine_subsets(
-        self,
-        desired: np.ndarray,
-        bound: np.ndarray,
-        gradients: np.ndarray,
-        mask: np.ndarray,
-        z: np.ndarray,
-        by_dual: np.ndarray,
-        residual_threshold: float,
-    ) -> np.ndarray | None:
-        """
-        Refine from every small subset of the rows that look tight.
-
-        Needed in degenerate states (several h ~ 0): OSQP's dual then spreads over dependent rows
-        (more than 3, or a tumor row and its opposite depth row), whose system is singular. In
-        3-D some set of at most 3 independent tight rows always certifies the optimum
-        (Caratheodory), so trying those subsets recovers the exact answer.
-
-        :param desired: Desired velocity (3,), m/s.
-        :param bound: Lower bounds (m,), m/s.
-        :param gradients: Constraint gradients (m, 3).
-        :param mask: Active rows (m,).
-        :param z: OSQP's (scaled) answer (3,).
-        :param by_dual: Rows OSQP's dual marks as tight (m,).
-        :param residual_threshold: Rows whose scaled residual is at most this are tried too.
-        :return: The first certified refinement, or ``None``.
-        """
-        # Dual-based identification can also miss a tight row OSQP has not fully resolved yet.
-        by_residual = gradients @ z - self._lower <= residual_threshold
-        candidates = np.flatnonzero(mask & (by_dual | by_residual))
-        if candidates.size > MAX_ENUMERATED_ROWS:
-            return None  # too many subsets for one tick: OSQP's own answer has to do
-        for size in range(1, min(SPACE_DIM, candidates.size) + 1):
-            for rows in itertools.combinations(candidates, size):
-                refined = self._refine(desired, bound, gradients, mask, np.array(rows))
-                if refined is not None:
-                    return refined
-        return None
-
-    def _refine(
-        self,
-        desired: np.ndarray,
-        bound: np.ndarray,
-        gradients: np.ndarray,
-        mask: np.ndarray,
-        rows: np.ndarray,
-    ) -> np.ndarray | None:
-        """
-        Exact minimiser when exactly the given rows hold with equality.
-
-        Solves ``v = v_d + G^T lam``, ``G v = b`` for the tight rows. The result is kept only if
-        it is a KKT point of the whole QP (``lam >= 0``, every active row satisfied), which for
-        this strictly convex problem makes it the unique optimum.
-
-        :param desired: Desired velocity (3,), m/s.
-        :param bound: Lower bounds (m,), m/s.
-        :param gradients: Constraint gradients (m, 3).
-        :param mask: Active rows (m,).
-        :param rows: Indices of the rows assumed to hold with equality (active rows).
-        :return: The refined velocity (3,), m/s, or ``None`` if it is not a KKT point.
-        """
-        if rows.size == 0:
-            return None  # would be the desired velocity, which is known to be unsafe
-        g = gradients[rows]
-        rhs = bound[rows] - g @ desired
-        if rows.size == 1:
-            # The common case, in closed form (np.linalg.solve costs ~5 us of overhead).
-            norm_squared = g[0] @ g[0]
-            if not norm_squared > 0.0:
-                return None
-            multipliers = rhs / norm_squared
-        else:
-            try:
-                multipliers = np.linalg.solve(g @ g.T, rhs)
-            except np.linalg.LinAlgError:
-                return None  # dependent rows: keep OSQP's answer
-        velocity = desired + g.T @ multipliers
-        magnitude = max(self._scale, np.abs(velocity).max(), np.abs(rhs).max())
-        tolerance = REFINE_TOLERANCE * magnitude
-        slack = np.where(mask, gradients @ velocity - bound, np.inf)
-        # NaN (from a nearly singular system) fails every comparison and is rejected.
-        if not (
-            multipliers.min() >= -tolerance
-            and slack.min() >= -tolerance
-            and np.abs(slack[rows]).max() <= tolerance
-        ):
-            return None
-        return velocity
-
     def _hold(
-        self, status: FilterStatus, bound: list[float], mask: list[bool], solve_time: float
+        self, status: FilterStatus, bound: list[float], mask: list[bool], solve_time: float,
+        solver: SolverId | None,
     ) -> FilterResult:
         """
         Zero-velocity result.
@@ -670,6 +368,7 @@ class CbfSafetyFilter:
         :param bound: Lower bounds (m floats), m/s; the slack of zero velocity is ``-bound``.
         :param mask: Active rows (m flags).
         :param solve_time: Time spent in the solver, s.
+        :param solver: The last solver asked.
         :return: The hold result.
         """
         return FilterResult(
@@ -680,7 +379,7 @@ class CbfSafetyFilter:
                 dtype=np.float64,
             ),
             solve_time_s=solve_time,
-            solver=self._answered_by,
+            solver=solver,
         )
 
     def _validated(

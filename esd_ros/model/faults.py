@@ -9,8 +9,9 @@ the nodes do in realtime mode:
   until it is ``input_timeout`` old, then holds zero velocity; the controller tracks that;
 - ``safety_filter``: the controller keeps tracking the last safe velocity until it is
   ``input_timeout`` old, then brakes (tracks zero velocity, ``u = -kd J^+ x'``);
-- ``velocity_controller``: the plant applies the last effort for ``command_hold``, then brakes
-  on its own (:class:`esd_ros.model.brake.JointBrake`).
+- ``velocity_controller``: the plant applies the last effort for ``command_hold``, lets the
+  joints coast until the command is ``input_timeout`` old, then brakes on its own
+  (:class:`esd_ros.model.brake.JointBrake`).
 
 A stalled plant freezes the (simulated) world, and the recorder takes no part in the control:
 neither moves the tip. A stall that ends resumes the nominal loop from fresh inputs (old inputs
@@ -111,8 +112,7 @@ def fault_sweep(
     cbf = CbfSafetyFilter(safe_set.size, alpha=effective_alpha(scenario, config.alpha),
                           velocity_scale=config.velocity_scale,
                           check_tolerance=config.check_tolerance, solver=config.solver)
-    detect_s = (timeout_ticks + 1) * dt if stage is not FaultStage.VELOCITY_CONTROLLER \
-        else (hold_ticks + 1) * dt
+    detect_s = (timeout_ticks + 1) * dt
     outcomes = []
     entered_before = np.zeros(safe_set.size, dtype=bool)
     barrier = nominal.barrier_values
@@ -141,8 +141,12 @@ def fault_sweep(
             state = plant.state
             q, qd = state.joint_positions, state.joint_velocities
             if stage is FaultStage.VELOCITY_CONTROLLER:
-                effort = (nominal.efforts[last] if step < hold_ticks
-                          else brake.effort(plant.true_joint_velocities))
+                if step < hold_ticks:
+                    effort = nominal.efforts[last]
+                elif step < timeout_ticks:
+                    effort = ZERO_VELOCITY   # zero effort: a late command, the joints coast
+                else:
+                    effort = brake.effort(plant.true_joint_velocities)
             else:
                 if step >= timeout_ticks:
                     safe = ZERO_VELOCITY

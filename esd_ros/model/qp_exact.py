@@ -21,8 +21,9 @@ solution), its multipliers are >= 0 and every row holds, each to a relative tole
 strictly convex problem that makes it the unique optimum. ``INFEASIBLE`` comes with a Farkas
 combination of the rows (nonnegative weights whose normals cancel while their bounds sum to a
 positive number). Anything else (nearly dependent rows, the iteration limit) is ``FAILED``, and
-the caller should use a general solver. NaN never yields ``SOLVED``: every certificate comparison
-fails on it.
+the caller should use a general solver (as the safety filter's ``exact`` backend in
+:mod:`esd_ros.model.qp_backends` does, through its fallback chain). NaN never yields ``SOLVED``:
+every certificate comparison fails on it.
 
 Inputs must be finite: :func:`min_deviation_velocity` checks them; :func:`solve_validated` is the
 hot path for callers that already did (the safety filter).

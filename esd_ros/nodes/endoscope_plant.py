@@ -12,21 +12,24 @@ Each tick integrates every period that has elapsed on the clock since the previo
 one; after a stall of the process up to MAX_CATCHUP_S of them, each published: the physics
 never falls behind the clock and every state reaches the bag). State stamps are the physics
 times, on the clock's grid. A command acts from the first step after it arrived for at most
-``command_hold`` (2 ms): a damping effort held for many periods would overshoot (the velocity
-loop converges at 130-455 1/s).
+``command_hold`` (two periods): a damping effort held for many periods would overshoot (the
+velocity loop converges at 130-455 1/s).
 
 Like a robot's drive, the plant has its own fail-safe: whenever it holds no fresh, valid command
-from velocity_controller (none yet, the hold expired, older than ``input_timeout`` by its receive
-time on the node clock, malformed, or sent while another publisher is matched on
-/joint_command), it brakes with :class:`esd_ros.model.brake.JointBrake` (joint damping at the
-default controller gains, scaled to be stable at ``rate_hz``): the joint velocities decay at
-127-455 1/s, so a tip at 2 mm/s stops within ~16 um. Zero effort would be coasting (the joints
-have no friction). The joints' effort, velocity and position limits are enforced in every step
-(esd_ros/model/limits.py): the actuator saturates, the velocity is clipped, the hard stops stop.
+from velocity_controller (none yet, older than ``input_timeout`` by its receive time on the node
+clock, malformed, or sent while another publisher is matched on /joint_command), it brakes with
+:class:`esd_ros.model.brake.JointBrake` (joint damping at the default controller gains, scaled
+to be stable at ``rate_hz``): the joint velocities decay at 127-455 1/s, so a tip at 2 mm/s
+stops within ~16 um after the brake acts. Between a command's hold and its timeout the joints
+coast (a late command, not a missing one); the stopping bound of docs/safety.md counts that
+window. Zero effort is never the answer to a fault. The joints' effort, velocity and position
+limits are enforced in every step (esd_ros/model/limits.py): the actuator saturates, the
+velocity is clipped, the hard stops stop.
 """
 
 from __future__ import annotations
 
+import collections
 from collections.abc import Sequence
 
 from diagnostic_msgs.msg import DiagnosticStatus
@@ -93,12 +96,17 @@ AUTOSTART_SETTLE_S = 0.5  # s the loop must stay connected before the autostart
 # Realtime: the most elapsed periods one tick integrates after a stall (beyond it the physics
 # skips time, counted as dropped periods): bounds the burst the rest of the graph must absorb.
 MAX_CATCHUP_S = 0.1
-# Realtime: a command acts for at most this long after it arrived (two 1 kHz periods: the
-# controller's next command is due after one). The upper bound keeps a stale command from
-# acting longer than a few periods: the stopping bound of docs/safety.md counts it as coasting.
-DEFAULT_COMMAND_HOLD_S = 0.002
+# Realtime: a command acts for at most this many periods after it arrived (the controller's
+# next command is due after one): 2 ms at 1 kHz. The upper bound keeps an old command from
+# acting longer than the watchdog would let it (docs/safety.md counts the hold in its bound).
+COMMAND_HOLD_PERIODS = 2
+DEFAULT_COMMAND_HOLD_S = 0.002   # at the default 1 kHz
 MIN_COMMAND_HOLD_S = 1e-4
-MAX_COMMAND_HOLD_S = 0.01
+MAX_COMMAND_HOLD_S = 0.05
+COAST_EFFORT = (0.0, 0.0, 0.0)
+# Commands kept with their receive times: enough to find the one in force at the start of each
+# step of a catch-up burst after a short stall.
+COMMAND_HISTORY = 16   # between a command's hold and its timeout: late, not missing
 
 
 class EndoscopePlantNode(Node):
@@ -124,10 +132,13 @@ class EndoscopePlantNode(Node):
             'realtime: until stopped', unit='s', low=0.0, high=MAX_DURATION_S, read_only=True,
         )
         guard.validate('command_hold', in_range(MIN_COMMAND_HOLD_S, MAX_COMMAND_HOLD_S))
+        default_hold = min(COMMAND_HOLD_PERIODS / self.settings.rate_hz,
+                           self.settings.input_timeout_ns / NANOSECONDS_PER_SECOND,
+                           MAX_COMMAND_HOLD_S)
         command_hold = declare(
-            self, 'command_hold', DEFAULT_COMMAND_HOLD_S,
-            'Realtime: longest a command acts after it arrived (set it above the controller '
-            'period); then the plant brakes until the next one', unit='s',
+            self, 'command_hold', max(MIN_COMMAND_HOLD_S, default_hold),
+            'Realtime: longest a command acts after it arrived (default: two periods); then '
+            'the joints coast until it is input_timeout old, then the plant brakes', unit='s',
             low=MIN_COMMAND_HOLD_S, high=MAX_COMMAND_HOLD_S, read_only=True,
         )
         self._hold_ns = round(command_hold * NANOSECONDS_PER_SECOND)
@@ -194,9 +205,12 @@ class EndoscopePlantNode(Node):
         self._pose_msg.header.frame_id = BASE_FRAME
         self._command = LatestInput(JOINT_COMMAND)
         self._trace = open_command_trace(self)
-        self._received: tuple[tuple[int, np.ndarray | None], ...] = ((0, None), (0, None))
+        # Newest first: (receive time, saturated effort or None for a rejected command).
+        self._received: collections.deque[tuple[int, np.ndarray | None]] = collections.deque(
+            maxlen=COMMAND_HISTORY)
         self._rejections = RejectionCounter(self)
         self._brake_steps = 0
+        self._coast_steps = 0
         self._saturated_commands = 0
         self.started = False
         self.finished = False
@@ -322,12 +336,12 @@ class EndoscopePlantNode(Node):
         else:
             self._command.set(effort, 0 if lockstep else self.get_clock().now().nanoseconds)
         if not lockstep:
-            # The latest two commands (None: a rejected one) with their receive times.
+            # The latest commands (None: a rejected one) with their receive times.
             value = self._command.value
             received = (self.get_clock().now().nanoseconds if value is None
                         else self._command.stamp_ns)
             held = None if value is None else self._saturated(value)
-            self._received = ((received, held), self._received[0])
+            self._received.appendleft((received, held))
             return
         if not self.started or self.finished:
             return
@@ -338,23 +352,34 @@ class EndoscopePlantNode(Node):
         self.plant.step(self._brake_effort() if command is None else self._saturated(command))
         self._publish_state(self.plant.time_ns)
 
-    def _effort_at(self, step_ns: int) -> np.ndarray | None:
+    def _effort_at(self, step_ns: int) -> np.ndarray | tuple[float, float, float] | None:
         """
         Pick the effort of the step that starts at a time (zero-order hold with a limit).
 
         A command acts from the first step that starts after it arrived, for at most
         ``command_hold``: holding a damping effort for many periods would overshoot (the
-        velocity loop converges at 130-455 1/s).
+        velocity loop converges at 130-455 1/s). Past the hold, while the command is not yet
+        ``input_timeout`` old, the joints coast (the next command is late, not missing: a
+        loaded machine delays ticks by milliseconds); from then on, the plant brakes.
 
         :param step_ns: the step's start on the node clock (ns).
-        :return: the saturated effort, or None when the plant must brake.
+        :return: the saturated effort, zero effort to coast, or None when the plant must brake.
         """
-        for received_ns, effort in self._received:
-            if received_ns <= step_ns:
-                if effort is None or step_ns - received_ns > self._hold_ns:
-                    return None
-                return effort
-        return None
+        if not self._received:
+            return None
+        # The newest command that arrived before the step started; when every command held
+        # arrived during it (a catch-up after a stall of this process), the oldest of them, the
+        # freshest word on this step, a fraction of a period early.
+        received_ns, effort = next(
+            (entry for entry in self._received if entry[0] <= step_ns),
+            (step_ns, self._received[-1][1]))
+        age_ns = step_ns - received_ns
+        if effort is None or age_ns > self.settings.input_timeout_ns:
+            return None
+        if age_ns > self._hold_ns:
+            self._coast_steps += 1
+            return COAST_EFFORT
+        return effort
 
     def _saturated(self, command: np.ndarray) -> np.ndarray:
         effort, saturated = saturate_effort(command, self._limits)
@@ -433,6 +458,7 @@ class EndoscopePlantNode(Node):
             'commands_received': self._command.received,
             'rejected_commands': self._rejections.total,
             'brake_ticks': self._brake_steps,
+            'coast_ticks': self._coast_steps,
             'foreign_messages': self._command_input.refused,
             'saturated_commands': self._saturated_commands,
             'limit_events': self._robot.limit_events,

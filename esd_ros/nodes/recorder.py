@@ -1,6 +1,15 @@
 """
 recorder node: every topic of the contract, serialized as received, into a rosbag2 MCAP bag.
 
+"Every topic" is esd_ros.topics.RECORDED_TOPICS: the contract's topics, /diagnostics and
+/parameter_events, where each node's rclpy announces every parameter change (``ros2 param set
+/safety_filter alpha 1.0``), so the bag says which alpha was in force at each tick. Of
+/parameter_events only the events that change or delete a parameter are written: the
+declarations every node makes while it starts race the recorder's subscription (which of them
+arrive differs from run to run, and a wall-clock node stamps them with the wall time), so they
+would make two lockstep runs of the same inputs record different bags while saying nothing the
+scenario and the nodes' parameter files do not.
+
 Subscriptions are raw (CDR bytes straight to the writer, no deserialization), reliable and deep
 enough that a lockstep burst never drops a message; the bag is closed (MCAP summary and
 metadata.yaml written) at the end and on Ctrl-C, with every message received.
@@ -8,6 +17,8 @@ metadata.yaml written) at the end and on Ctrl-C, with every message received.
 In one process (esd_ros/graph.py) a topic can instead be recorded at its publishers
 (:meth:`RecorderNode.record_at_publisher`): the bytes they send, when they send them, without
 a delivery back through DDS (half the deliveries of a lockstep tick were the recorder's).
+/parameter_events has no such tap (rclpy publishes it inside each node), so it is always recorded
+through its subscription.
 """
 
 from __future__ import annotations
@@ -15,13 +26,21 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from rcl_interfaces.msg import ParameterEvent
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
+from rclpy.serialization import deserialize_message
 from rclpy.subscription import Subscription
 
 from esd_ros.bag_writer import DEFAULT_FLUSH_PERIOD_S, BagWriter, Compression
 from esd_ros.nodes.common import declare, run_node
-from esd_ros.topics import RECORDED_TOPICS, RECORDER, RECORDER_QUEUE_DEPTH, topic_qos
+from esd_ros.topics import (
+    PARAMETER_EVENTS,
+    RECORDED_TOPICS,
+    RECORDER,
+    RECORDER_QUEUE_DEPTH,
+    topic_qos,
+)
 
 
 class RecorderNode(Node):
@@ -94,12 +113,15 @@ class RecorderNode(Node):
             self.message_counts[topic] = 0
             self.received_counts[topic] = 0
             every = self._decimation if topic in decimated else 1
-            self._recorders[topic] = self._make_recorder(topic, connection, every)
+            keep = _changes_parameters if topic == PARAMETER_EVENTS else None
+            self._recorders[topic] = self._make_recorder(topic, connection, every, keep)
             self._subscribe(topic)
         self.get_logger().info(f'recording {len(topics)} topics to {self.bag_path}')
 
-    def _make_recorder(self, topic: str, connection: object,
-                       every: int) -> Callable[[bytes], None]:
+    def _make_recorder(
+        self, topic: str, connection: object, every: int,
+        keep: Callable[[bytes], bool] | None = None,
+    ) -> Callable[[bytes], None]:
         received_counts, message_counts = self.received_counts, self.message_counts
         write = self._writer.write
         # The clock's rcl handle: Clock.now() builds two Python objects per call, and this runs
@@ -109,7 +131,7 @@ class RecorderNode(Node):
         def record(serialized: bytes) -> None:
             received = received_counts[topic]
             received_counts[topic] = received + 1
-            if received % every:
+            if received % every or (keep is not None and not keep(serialized)):
                 return
             write(connection, read_clock().nanoseconds, serialized)
             message_counts[topic] += 1
@@ -164,6 +186,12 @@ class RecorderNode(Node):
     def close(self) -> None:
         """Finish the bag (summary and metadata); idempotent."""
         self._writer.close()
+
+
+def _changes_parameters(serialized: bytes) -> bool:
+    """:return: whether a serialized ParameterEvent changes or deletes a parameter."""
+    event = deserialize_message(serialized, ParameterEvent)
+    return bool(event.changed_parameters or event.deleted_parameters)
 
 
 def main(args: Sequence[str] | None = None) -> int:

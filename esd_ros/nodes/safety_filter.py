@@ -114,7 +114,8 @@ class SafetyFilterNode(Node):
         )
         solver = SolverKind.parse(declare(
             self, 'solver', DEFAULT_SOLVER.value,
-            "QP solver: 'exact' (closed-form active set, OSQP fallback) or 'osqp'",
+            "QP solver: 'exact' (closed-form active set, OSQP fallback), 'osqp' or 'quadprog' "
+            '(needs the quadprog package)',
             read_only=True,
         ))
         issf_epsilon = declare(
