@@ -2,6 +2,7 @@
 
 from glob import glob
 import os
+import sys
 
 from setuptools import find_packages, setup
 
@@ -25,13 +26,17 @@ USE_SYSTEM_ROS = bool(os.environ.get('AMENT_PREFIX_PATH')) or os.environ.get(
     'ESD_ROS_SYSTEM_ROS', ''
 ) not in ('', '0')
 
-NODE_EXECUTABLES = {
-    'planner': 'esd_ros.nodes.planner:main',
-    'safety_filter': 'esd_ros.nodes.safety_filter:main',
-    'velocity_controller': 'esd_ros.nodes.velocity_controller:main',
-    'endoscope_plant': 'esd_ros.nodes.endoscope_plant:main',
-    'recorder': 'esd_ros.nodes.recorder:main',
-}
+
+
+def _node_console_scripts() -> list[str]:
+    """Read the node executables from the node registry (pure data, nothing to install first)."""
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    try:
+        from esd_ros.contract.registry import console_scripts
+    finally:
+        sys.path.pop(0)
+    return console_scripts()
+
 
 
 def _share(*parts: str) -> str:
@@ -41,7 +46,7 @@ def _share(*parts: str) -> str:
 setup(
     name=PACKAGE_NAME,
     version='0.1.0',
-    packages=find_packages(exclude=['test']),
+    packages=find_packages(exclude=['test', 'test.*']),
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE_NAME]),
         (_share(), ['package.xml']),
@@ -73,6 +78,8 @@ setup(
             'colcon-core>=0.15',
             'colcon-python-setup-py>=0.2.8',
             'colcon-ros>=0.4',
+            # test/test_layers.py: the layers contract (.importlinter)
+            'import-linter>=2.0',
             'quadprog>=0.1.11',
         ],
         'quadprog': ['quadprog>=0.1.11'],
@@ -84,7 +91,6 @@ setup(
     license='Apache-2.0',
     tests_require=['pytest'],
     entry_points={
-        'console_scripts': ['esd = esd_ros.cli:main']
-        + [f'{name} = {target}' for name, target in NODE_EXECUTABLES.items()],
+        'console_scripts': ['esd = esd_ros.cli:main'] + _node_console_scripts(),
     },
 )

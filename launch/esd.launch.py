@@ -1,7 +1,7 @@
 """
 The esd_ros node graph for a ROS 2 installation: ``ros2 launch esd_ros esd.launch.py bag:=DIR``.
 
-The same five processes as ``esd launch`` (esd_ros/launcher.py), with the same parameters:
+The same five processes as ``esd launch`` (esd_ros/launch/launcher.py), with the same parameters:
 config/params.yaml, then the scenario, mode and rate given here. Arguments: ``scenario``
 (bundled name or file path, default scenario3), ``mode`` (realtime | lockstep, default realtime),
 ``rate_hz`` (default 1000.0) and ``bag`` (output directory, must not exist; required).
@@ -24,13 +24,16 @@ from launch.events import Shutdown
 from launch.substitutions import LaunchConfiguration, PythonExpression
 from launch_ros.actions import Node
 
+from esd_ros.contract.registry import NODE_NAMES, RunParameter
+from esd_ros.contract.registry import NODES as NODE_SPECS
 from launch import LaunchDescription
 
 PACKAGE = 'esd_ros'
 PARAMS_FILE = ('config', 'params.yaml')     # under share/esd_ros
-# Start order as in esd launch: the recorder first so it hears everything, the plant last.
-NODES = ('recorder', 'planner', 'safety_filter', 'velocity_controller', 'endoscope_plant')
-SCENARIO_NODES = ('planner', 'safety_filter', 'endoscope_plant')
+# The node registry's start order, as esd launch: the recorder first so it hears everything, the
+# plant last.
+NODES = NODE_NAMES
+SCENARIO_NODES = tuple(spec.name for spec in NODE_SPECS if spec.takes(RunParameter.SCENARIO))
 DEFAULT_SCENARIO = 'scenario3'
 DEFAULT_MODE = 'realtime'
 DEFAULT_RATE_HZ = '1000.0'

@@ -35,9 +35,9 @@ class GraphRuns:
         """Return (bag path, GraphRunResult) of a lockstep run, running it the first time."""
         key = (scenario, alpha, duration, tag, record_at_publishers)
         if key not in self._runs:
-            from esd_ros.executors import ExecutorKind
-            from esd_ros.graph import GraphOptions, InProcessGraph
-            from esd_ros.model.scenario import resolve_scenario_path
+            from esd_ros.core.scenario import resolve_scenario_path
+            from esd_ros.ros.executors import ExecutorKind
+            from esd_ros.ros.graph import GraphOptions, InProcessGraph
 
             bag = self._root / f'{scenario}-a{alpha}-d{duration}{tag}'
             options = GraphOptions(

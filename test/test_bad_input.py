@@ -22,7 +22,7 @@ import pytest
 import yaml
 
 from esd_ros.cli import main as esd_main
-from esd_ros.exit_codes import EXIT_BAD_INPUT
+from esd_ros.contract.exit_codes import EXIT_BAD_INPUT
 
 SCENARIOS = REPO_ROOT / 'config' / 'scenarios'
 ESD = Path(sys.executable).parent / 'esd'
@@ -66,7 +66,7 @@ def _alias_bomb(levels: int = 9, width: int = 9) -> str:
 
 # (id, esd sim arguments before --bag, a scenario file's text or None, what the line names)
 CASES = [
-    # the run's flags, against esd_ros.model.bounds
+    # the run's flags, against esd_ros.core.bounds
     ('alpha-5000', ['--alpha', '5000'], None, '--alpha: must be <='),
     ('alpha-above-the-bound', ['--alpha', '16'], None, '--alpha: must be <='),
     ('alpha-nan', ['--alpha', 'nan'], None, '--alpha: must be a finite number'),
@@ -243,7 +243,7 @@ def test_a_node_refusing_after_the_check_is_bad_input_and_leaves_no_bag(
     """Map an exception while the graph is built (the recorder's bag open) to exit 2, no bag."""
     from rclpy.exceptions import InvalidParameterValueException
 
-    import esd_ros.graph as graph
+    import esd_ros.ros.graph as graph
 
     opened: list[str] = []
 
@@ -264,7 +264,7 @@ def test_a_launched_node_refusing_before_the_run_is_bad_input(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """Map a node process exiting 2 before the graph connected to exit 2 and its reason."""
-    import esd_ros.launcher as launcher
+    import esd_ros.launch.launcher as launcher
 
     log = tmp_path / 'logs' / 'safety_filter.log'
 
@@ -310,7 +310,7 @@ def test_alias_bomb_is_refused_in_bounded_memory_and_time(tmp_path: Path) -> Non
     bag = tmp_path / 'bag'
     child = textwrap.dedent(f'''
         import resource, sys
-        import esd_ros.bag_writer, esd_ros.commands.sim, esd_ros.model.scenario
+        import esd_ros.bags.writer, esd_ros.commands.sim, esd_ros.core.scenario
         from esd_ros.cli import build_parser
         args = build_parser().parse_args(['sim', {str(bomb)!r}, '--bag', {str(bag)!r}])
         with open('/proc/self/statm') as statm:

@@ -16,7 +16,7 @@ import pytest
 from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
-from esd_ros.bag_reader import (
+from esd_ros.bags.reader import (
     BagLayout,
     BagReader,
     BagReadError,
@@ -318,8 +318,9 @@ def test_not_a_bag_is_named(tmp_path: Path) -> None:
 
 def _our_bag(path: Path, *, zstd: bool = False, count: int = 3000) -> Path:
     """Write /ee_pose with the project's BagWriter (CRCs computed), small chunks."""
-    from esd_ros.bag_writer import BagWriter, Compression
-    from esd_ros.topics import EE_POSE, topic_qos
+    from esd_ros.bags.writer import BagWriter, Compression
+    from esd_ros.contract.topics import EE_POSE
+    from esd_ros.ros.qos import topic_qos
 
     writer = BagWriter(path, compression=Compression.ZSTD if zstd else Compression.NONE,
                        max_chunk_bytes=64 * 1024)

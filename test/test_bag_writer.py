@@ -14,8 +14,9 @@ from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, W
 from rosbags.typesys import Stores, get_typestore
 import zstandard
 
-from esd_ros.bag_writer import BAG_FORMAT_VERSION, BagWriter, Compression, _rosbag_qos
-from esd_ros.topics import RECORDED_TOPICS, topic_qos
+from esd_ros.bags.writer import BAG_FORMAT_VERSION, BagWriter, Compression, _rosbag_qos
+from esd_ros.contract.topics import RECORDED_TOPICS
+from esd_ros.ros.qos import topic_qos
 
 LONG_PERIOD_S = 3600.0  # no flush by wall time during the test
 # MCAP framing: opcode u8 + length u64; a Chunk body opens with start, end, uncompressed size

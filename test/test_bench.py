@@ -6,7 +6,7 @@ import json
 import subprocess
 import sys
 
-from esd_ros.bench import REQUIRED_KEYS, is_number
+from esd_ros.studies.bench import REQUIRED_KEYS, is_number
 
 BENCH_TIMEOUT_S = 240  # a quick run takes ~25 s here; generous for a loaded CI machine
 REASONS = {  # the keys that may explain a missing figure
@@ -67,7 +67,7 @@ def _write_traces(tmp_path, sent_lines: list[str], received_lines: list[str]) ->
 
 def test_command_latencies_match_commands_by_their_floats(tmp_path) -> None:
     """Pair each received command with the state it answers, whatever was lost or reordered."""
-    from esd_ros.bench import command_latencies
+    from esd_ros.studies.bench import command_latencies
 
     controller, plant = _write_traces(tmp_path, [
         'sent,0.1,0.2,0.3,1000000,1750000',     # state at 1 ms, sent at 1.75 ms
@@ -96,7 +96,7 @@ def test_command_latencies_name_the_bad_line(tmp_path) -> None:
     """Reject a malformed trace line with its file and line number."""
     import pytest
 
-    from esd_ros.bench import command_latencies
+    from esd_ros.studies.bench import command_latencies
 
     controller, plant = _write_traces(
         tmp_path, ['sent,0.1,0.2,0.3,1000000,1750000'], ['received,0.1,0.2,0.3,soon'])

@@ -1,5 +1,5 @@
 """
-Property-based tests of esd_ros.model.cbf_filter against an independent brute-force QP solution.
+Property-based tests of esd_ros.core.cbf_filter against an independent brute-force QP solution.
 
 The reference enumerates every subset of the active constraints, solves the KKT equality system
 of each with numpy and keeps the cheapest candidate that is primal feasible with nonnegative
@@ -16,20 +16,20 @@ from hypothesis import strategies as st
 import numpy as np
 import pytest
 
-from esd_ros.model import cbf_filter, qp_backends
-from esd_ros.model.cbf_filter import (
+from esd_ros.core import cbf_filter, qp_backends
+from esd_ros.core.cbf_filter import (
     DEFAULT_SOLVER,
     CbfSafetyFilter,
     FilterResult,
     FilterStatus,
     SolverKind,
 )
-from esd_ros.model.qp_exact import ExactSolution, QpStatus
-from esd_ros.model.safe_set import BarrierSpec, ConstraintKind, SafeSet
+from esd_ros.core.qp_exact import ExactSolution, QpStatus
+from esd_ros.core.safe_set import BarrierSpec, ConstraintKind, SafeSet
 
 CONSTRAINT_TOLERANCE = 1e-9  # m/s, the filter's guarantee on every active constraint
 MATCH_TOLERANCE = 1e-9  # m/s, agreement with the brute-force reference
-# m/s: no node accepts a faster velocity (esd_ros.messages.MAX_ABS_SPEED_M_S; not imported, the
+# m/s: no node accepts a faster velocity (esd_ros.ros.messages.MAX_ABS_SPEED_M_S; not imported, the
 # model's tests need no ROS messages).
 MAX_ABS_SPEED_M_S = 1.0
 REFERENCE_TOLERANCE = 1e-12  # m/s, feasibility / multiplier slack inside the reference

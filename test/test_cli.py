@@ -11,8 +11,8 @@ import time
 
 import pytest
 
+from esd_ros.analysis.verify import verify_bag
 from esd_ros.cli import main as esd_main
-from esd_ros.verify import verify_bag
 
 FIRST_CHUNK_BYTES = 1 << 20  # the MCAP writer flushes its first chunk at ~1 MiB
 DEADLINE_S = 60.0
@@ -86,8 +86,8 @@ def test_sim_with_overrides_records_the_effective_scenario(
     assert str(bag) in out
     report = verify_bag(bag)
     assert report.samples == 501
-    from esd_ros.bag_reader import read_run
-    from esd_ros.model.scenario import parse_scenario
+    from esd_ros.bags.reader import read_run
+    from esd_ros.core.scenario import parse_scenario
 
     recorded = parse_scenario(read_run(bag).scenario_text)
     assert recorded.alpha == 0.7
@@ -127,10 +127,10 @@ def test_sim_records_the_disturbance_and_matches_the_pure_sim(
     """Record --disturbance in the bag (verify reports it) and disturb as the pure sim does."""
     import numpy as np
 
-    from esd_ros.bag_reader import iter_messages
-    from esd_ros.model.disturbance import parse_disturbance
-    from esd_ros.model.scenario import load_scenario
-    from esd_ros.model.sim import SimConfig, simulate
+    from esd_ros.bags.reader import iter_messages
+    from esd_ros.core.disturbance import parse_disturbance
+    from esd_ros.core.scenario import load_scenario
+    from esd_ros.core.sim import SimConfig, simulate
 
     spec = 'torque=random:2e-5,2e-8,5e-9@5;noise=1e-7,1e-6;seed=3'
     bag = tmp_path / 'disturbed'

@@ -1,12 +1,12 @@
-"""Tests of esd_ros.model.controller: the model-free law u = -kd J^+(q) (J(q) qd - xs)."""
+"""Tests of esd_ros.core.controller: the model-free law u = -kd J^+(q) (J(q) qd - xs)."""
 
 import math
 
 import numpy as np
 import pytest
 
-from esd_ros.model.controller import DEFAULT_KD, VelocityController
-from esd_ros.model.robot import EndoscopeRobot
+from esd_ros.core.controller import DEFAULT_KD, VelocityController
+from esd_ros.core.robot import EndoscopeRobot
 
 ROBOT = EndoscopeRobot()
 N_RANDOM = 200

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from esd_ros.model.disturbance import (
+from esd_ros.core.disturbance import (
     BoucWenTransmission,
     Disturbance,
     DisturbanceSpecError,
@@ -13,8 +13,8 @@ from esd_ros.model.disturbance import (
     disturbance_bound,
     parse_disturbance,
 )
-from esd_ros.model.scenario import load_scenario
-from esd_ros.model.sim import SimConfig, simulate
+from esd_ros.core.scenario import load_scenario
+from esd_ros.core.sim import SimConfig, simulate
 
 PERIOD_S = 1e-3
 

@@ -1,7 +1,7 @@
 """
 Fail safe means stopped: the pure watchdog and brake decisions, the gain bounds, and the nodes.
 
-The first half needs no rclpy (esd_ros.model.watchdog, .brake, .bounds); the second runs nodes:
+The first half needs no rclpy (esd_ros.core.watchdog, .brake, .bounds); the second runs nodes:
 parameter attacks refused with a reason (the node keeps running), a foreign publisher on each
 command and state topic held off while the graph keeps h >= 0.
 """
@@ -19,7 +19,7 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from esd_ros.model.bounds import (
+from esd_ros.core.bounds import (
     ALPHA_LOOP_FRACTION,
     MAX_DIAGNOSTICS_PERIOD_S,
     alpha_limit,
@@ -29,10 +29,10 @@ from esd_ros.model.bounds import (
     stable_gains,
     velocity_loop_rates,
 )
-from esd_ros.model.brake import JointBrake, stopping_distance
-from esd_ros.model.controller import DEFAULT_KD
-from esd_ros.model.robot import JointLimits
-from esd_ros.model.watchdog import (
+from esd_ros.core.brake import JointBrake, stopping_distance
+from esd_ros.core.controller import DEFAULT_KD
+from esd_ros.core.robot import JointLimits
+from esd_ros.core.watchdog import (
     MAX_FUTURE_SKEW_NS,
     InputState,
     LatestInput,
@@ -40,6 +40,7 @@ from esd_ros.model.watchdog import (
     PublisherIdentity,
     future_stamp_reason,
 )
+from esd_ros.ros.qos import message_class
 
 OURS = PublisherIdentity('safety_filter', '/')
 STRANGER = PublisherIdentity('intruder', '/')
@@ -177,8 +178,8 @@ def test_brake_opposes_the_motion_and_saturates() -> None:
 
 def test_plant_brake_stops_the_joints_at_its_decay_rate() -> None:
     """Integrate the plant with only the brake: the velocity decays, the tip stops in bound."""
-    from esd_ros.model.limits import JointLimitedRobot
-    from esd_ros.model.plant import EndoscopePlant
+    from esd_ros.core.limits import JointLimitedRobot
+    from esd_ros.core.plant import EndoscopePlant
 
     robot = JointLimitedRobot()
     plant = EndoscopePlant(robot, (0.003, 0.2, -0.2), 1_000_000,
@@ -219,10 +220,10 @@ def _set(node, name: str, value):
 ])
 def test_parameter_attacks_are_refused_and_the_node_goes_on(context, factory: str, name: str,
                                                              value, reason: str) -> None:
-    from esd_ros.nodes.endoscope_plant import EndoscopePlantNode
-    from esd_ros.nodes.planner import PlannerNode
-    from esd_ros.nodes.safety_filter import SafetyFilterNode
-    from esd_ros.nodes.velocity_controller import VelocityControllerNode
+    from esd_ros.ros.nodes.endoscope_plant import EndoscopePlantNode
+    from esd_ros.ros.nodes.planner import PlannerNode
+    from esd_ros.ros.nodes.safety_filter import SafetyFilterNode
+    from esd_ros.ros.nodes.velocity_controller import VelocityControllerNode
 
     node_class = {'safety_filter': SafetyFilterNode, 'velocity_controller': VelocityControllerNode,
                   'planner': PlannerNode, 'endoscope_plant': EndoscopePlantNode}[factory]
@@ -245,7 +246,7 @@ def test_diagnostics_period_is_bounded_by_the_liveness_it_serves() -> None:
 
 def test_realtime_node_on_sim_time_does_not_start(context) -> None:
     """Any /clock publisher would own a realtime node's watchdog: refused at start."""
-    from esd_ros.nodes.velocity_controller import VelocityControllerNode
+    from esd_ros.ros.nodes.velocity_controller import VelocityControllerNode
 
     with pytest.raises(ValueError, match='use_sim_time'):
         VelocityControllerNode(context=context,
@@ -254,9 +255,10 @@ def test_realtime_node_on_sim_time_does_not_start(context) -> None:
 
 def test_gate_with_real_publishers_refuses_a_stranger(context) -> None:
     """The sender check on a live subscription: ours accepted, a stranger's refused."""
-    from esd_ros.executors import ExecutorKind, make_executor
-    from esd_ros.nodes.velocity_controller import VelocityControllerNode
-    from esd_ros.topics import SAFE_TWIST, topic_qos
+    from esd_ros.contract.topics import SAFE_TWIST
+    from esd_ros.ros.executors import ExecutorKind, make_executor
+    from esd_ros.ros.nodes.velocity_controller import VelocityControllerNode
+    from esd_ros.ros.qos import topic_qos
 
     controller = VelocityControllerNode(context=context, parameter_overrides=[
         Parameter('autostart', value=False)])
@@ -295,8 +297,8 @@ def test_gate_with_real_publishers_refuses_a_stranger(context) -> None:
 
 def _forger(topic: str, graph):
     """Build a message factory for a forged message on a topic at the graph's current tick."""
-    from esd_ros.messages import fill_pose, fill_twist, set_stamp
-    from esd_ros.model.robot import JOINT_NAMES
+    from esd_ros.core.robot import JOINT_NAMES
+    from esd_ros.ros.messages import fill_pose, fill_twist, set_stamp
 
     target = np.array(graph.safety_filter.scenario.tumors[0].center)
 
@@ -332,10 +334,11 @@ def _forger(topic: str, graph):
                                    '/joint_states'])
 def test_a_foreign_publisher_is_held_off_and_h_stays_positive(tmp_path, topic: str) -> None:
     """Forge well-formed, fresh messages toward the tumor from 0.5 s on: refused, h >= 0."""
-    from esd_ros.graph import GraphOptions, InProcessGraph
-    from esd_ros.model.safe_set import SafeSet
-    from esd_ros.model.scenario import load_scenario, resolve_scenario_path
-    from esd_ros.topics import TOPICS, topic_qos
+    from esd_ros.contract.topics import TOPICS
+    from esd_ros.core.safe_set import SafeSet
+    from esd_ros.core.scenario import load_scenario, resolve_scenario_path
+    from esd_ros.ros.graph import GraphOptions, InProcessGraph
+    from esd_ros.ros.qos import topic_qos
 
     options = GraphOptions(scenario=str(resolve_scenario_path('scenario4')),
                            bag=tmp_path / 'bag', duration=2.0)
@@ -344,7 +347,8 @@ def test_a_foreign_publisher_is_held_off_and_h_stays_positive(tmp_path, topic: s
         graph.safety_filter = next(node for node in graph.nodes
                                    if node.get_name() == 'safety_filter')
         intruder = rclpy.create_node('intruder', context=graph.context)
-        forged = intruder.create_publisher(TOPICS[topic].message_class, topic, topic_qos(topic))
+        forged = intruder.create_publisher(message_class(TOPICS[topic].type_name), topic,
+                                           topic_qos(topic))
         make = _forger(topic, graph)
 
         forged_ticks: list[int] = []
@@ -385,8 +389,8 @@ def test_a_foreign_publisher_is_held_off_and_h_stays_positive(tmp_path, topic: s
 
 @pytest.fixture(scope='module')
 def scenario4_nominal():
-    from esd_ros.model.scenario import load_scenario
-    from esd_ros.model.sim import simulate
+    from esd_ros.core.scenario import load_scenario
+    from esd_ros.core.sim import simulate
 
     scenario = load_scenario('scenario4')
     return scenario, simulate(scenario)
@@ -395,7 +399,7 @@ def scenario4_nominal():
 @pytest.mark.parametrize('stage', ['planner', 'safety_filter', 'velocity_controller'])
 def test_a_stage_stalled_at_any_moment_leaves_h_positive(scenario4_nominal, stage: str) -> None:
     """The fault sweep (pure loop, the nodes' default timeouts): h >= 0, travel within bound."""
-    from esd_ros.model.faults import FaultStage, fault_sweep
+    from esd_ros.core.faults import FaultStage, fault_sweep
 
     scenario, nominal = scenario4_nominal
     outcomes = fault_sweep(scenario, FaultStage(stage), nominal=nominal, every_ticks=97)

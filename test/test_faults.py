@@ -4,11 +4,12 @@ Faults injected into the multi-process graph (`esd launch --fault`): every node 
 Scenario 4, realtime at 250 Hz: what this 2-core machine sustains with five node processes (at
 1 kHz their timers fall behind, stalls longer than the 50 ms input timeout make the plant brake
 and the tip lags far behind the cut, so no fault moment would be a hazard). The fault comes at
-the first moment the pure-numpy loop (esd_ros.model.sim, at the same rate and gains) has the tip
+the first moment the pure-numpy loop (esd_ros.core.sim, at the same rate and gains) has the tip
 moving toward the enforced constraint of smallest h while that h is small: the moment a coasting
 tip would cross the margin soonest. A stop longer than the liveness timeout and a kill must stop
 the graph with exit 3 naming the node, and h >= 0 must hold on every enforced constraint of the
-bag (computed from the bag alone, esd_ros.verify). A stop shorter than the liveness timeout is
+bag (computed from the bag alone, esd_ros.analysis.verify). A stop shorter than the liveness
+timeout is
 survived: the run goes on and its verdict is the exit status.
 
 A bag only certifies what it holds: each test also requires that the bag shows the tip
@@ -34,22 +35,22 @@ import sys
 import numpy as np
 import pytest
 
-from esd_ros.bag_writer import DEFAULT_FLUSH_PERIOD_S
-from esd_ros.exit_codes import EXIT_RUN_FAILED, EXIT_TASK_NOT_DONE
-from esd_ros.launcher import DEFAULT_LIVENESS_TIMEOUT_S, process_exists
-from esd_ros.model.bounds import stable_gains
-from esd_ros.model.controller import DEFAULT_KD
-from esd_ros.model.safe_set import SafeSet, activation_mask_over_time
-from esd_ros.model.scenario import load_scenario
-from esd_ros.model.sim import SimConfig, simulate
-from esd_ros.topics import (
+from esd_ros.analysis.verify import VerificationReport, verify_bag
+from esd_ros.bags.writer import DEFAULT_FLUSH_PERIOD_S
+from esd_ros.contract.exit_codes import EXIT_RUN_FAILED, EXIT_TASK_NOT_DONE
+from esd_ros.contract.topics import (
     ENDOSCOPE_PLANT,
     PLANNER,
     RECORDER,
     SAFETY_FILTER,
     VELOCITY_CONTROLLER,
 )
-from esd_ros.verify import VerificationReport, verify_bag
+from esd_ros.core.bounds import stable_gains
+from esd_ros.core.controller import DEFAULT_KD
+from esd_ros.core.safe_set import SafeSet, activation_mask_over_time
+from esd_ros.core.scenario import load_scenario
+from esd_ros.core.sim import SimConfig, simulate
+from esd_ros.launch.launcher import DEFAULT_LIVENESS_TIMEOUT_S, process_exists
 
 SCENARIO = 'scenario4'
 RATE_HZ = 250.0
@@ -171,8 +172,8 @@ def _assert_bag_ends_with_the_plant(run: LaunchRun) -> None:
 
 def _recorded_tip(bag: Path) -> tuple[np.ndarray, np.ndarray]:
     """:return: times (s from the first) and (N, 3) positions of the bag's /ee_pose."""
-    from esd_ros.bag_reader import BagReader, Keep, stamped_vectors
-    from esd_ros.topics import EE_POSE
+    from esd_ros.bags.reader import BagReader, Keep, stamped_vectors
+    from esd_ros.contract.topics import EE_POSE
 
     contents = BagReader(bag).read(
         lambda info: Keep.DATA if info.name == EE_POSE else Keep.NOTHING)
@@ -290,8 +291,8 @@ def test_a_stop_shorter_than_the_liveness_timeout_is_survived(tmp_path: Path) ->
 def test_fault_specs_are_checked_before_anything_starts(tmp_path: Path) -> None:
     """A malformed fault, an unknown node or a fault after the run's end: exit 2, no bag."""
     from esd_ros.cli import main
-    from esd_ros.exit_codes import EXIT_BAD_INPUT
-    from esd_ros.launcher import FaultAction, FaultSpec, parse_fault
+    from esd_ros.contract.exit_codes import EXIT_BAD_INPUT
+    from esd_ros.launch.launcher import FaultAction, FaultSpec, parse_fault
 
     assert parse_fault('safety_filter:stop@1.5+0.2') == FaultSpec(
         SAFETY_FILTER, FaultAction.STOP, 1.5, 0.2)

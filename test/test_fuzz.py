@@ -11,11 +11,11 @@ from hypothesis import strategies as st
 import pytest
 import yaml
 
+from esd_ros.analysis.verify import verify_trajectory
 from esd_ros.cli import main as esd_main
-from esd_ros.model.scenario import ScenarioError, check_feasible, scenario_from_dict
-from esd_ros.model.sim import SimConfig, simulate
-from esd_ros.scenario_gen import random_scenario, random_scenario_dict
-from esd_ros.verify import verify_trajectory
+from esd_ros.core.scenario import ScenarioError, check_feasible, scenario_from_dict
+from esd_ros.core.scenario_gen import random_scenario, random_scenario_dict
+from esd_ros.core.sim import SimConfig, simulate
 
 FUZZ_DURATION_S = 2.0  # s of each valid run: enough to reach the margins of small scenarios
 
@@ -74,7 +74,7 @@ MUTATIONS = [
     (('depth',), {'tumor': 'nobody', 'radius': 0.01}, 'depth.tumor'),
     (('depth',), {'tumor': 'target', 'radius': 0.0001}, 'depth.radius'),
     (('duration',), -5.0, 'duration'),
-    # beyond the bounds (esd_ros.model.bounds)
+    # beyond the bounds (esd_ros.core.bounds)
     (('name',), '../escape', 'name'),
     (('name',), 'ran\x00dom', 'name'),
     (('speed',), 1e-300, 'speed'),

@@ -7,11 +7,9 @@ from collections import defaultdict
 import numpy as np
 import pytest
 
-from esd_ros.bag_reader import iter_messages
-from esd_ros.model.robot import JOINT_NAMES, EndoscopeRobot
-from esd_ros.model.scenario import load_scenario
-from esd_ros.model.sim import SimConfig, simulate
-from esd_ros.topics import (
+from esd_ros.analysis.verify import verify_bag
+from esd_ros.bags.reader import iter_messages
+from esd_ros.contract.topics import (
     DIAGNOSTICS,
     EE_POSE,
     JOINT_STATES,
@@ -19,7 +17,10 @@ from esd_ros.topics import (
     PER_TICK_TOPICS,
     RECORDED_TOPICS,
 )
-from esd_ros.verify import verify_bag
+from esd_ros.core.robot import JOINT_NAMES, EndoscopeRobot
+from esd_ros.core.scenario import load_scenario
+from esd_ros.core.sim import SimConfig, simulate
+from esd_ros.ros.qos import message_class
 
 SCENARIOS = ('scenario1', 'scenario2', 'scenario3', 'scenario4')
 MIN_SWEPT_DEGREES = 340.0
@@ -159,12 +160,14 @@ def _outside_publisher(topic: str):
     import rclpy
     from rclpy.context import Context
 
-    from esd_ros.topics import TOPICS, topic_qos
+    from esd_ros.contract.topics import TOPICS
+    from esd_ros.ros.qos import topic_qos
 
     context = Context()
     rclpy.init(context=context)
     node = rclpy.create_node('outside_publisher', context=context)
-    publisher = node.create_publisher(TOPICS[topic].message_class, topic, topic_qos(topic))
+    publisher = node.create_publisher(message_class(TOPICS[topic].type_name), topic,
+                                      topic_qos(topic))
     return context, node, publisher
 
 
@@ -182,9 +185,9 @@ def test_a_topic_with_an_outside_publisher_is_recorded_by_subscription(tmp_path)
     from geometry_msgs.msg import PointStamped
     import rclpy
 
-    from esd_ros.graph import GraphOptions, InProcessGraph
-    from esd_ros.model.scenario import resolve_scenario_path
-    from esd_ros.topics import REFERENCE
+    from esd_ros.contract.topics import REFERENCE
+    from esd_ros.core.scenario import resolve_scenario_path
+    from esd_ros.ros.graph import GraphOptions, InProcessGraph
 
     context, node, publisher = _outside_publisher(REFERENCE)
     injected = PointStamped()
@@ -217,9 +220,9 @@ def test_an_outside_publisher_joining_during_the_run_is_reported(tmp_path) -> No
     """Say which topic recorded at the publishers got an outside publisher during the run."""
     import rclpy
 
-    from esd_ros.graph import GraphOptions, InProcessGraph
-    from esd_ros.model.scenario import resolve_scenario_path
-    from esd_ros.topics import REFERENCE
+    from esd_ros.contract.topics import REFERENCE
+    from esd_ros.core.scenario import resolve_scenario_path
+    from esd_ros.ros.graph import GraphOptions, InProcessGraph
 
     outside: list = []
     try:

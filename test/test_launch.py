@@ -22,9 +22,24 @@ from conftest import REPO_ROOT
 import pytest
 import yaml
 
-from esd_ros.bag_reader import BagReader, Keep
-from esd_ros.exit_codes import EXIT_INTERRUPTED, EXIT_RUN_FAILED, EXIT_SAFE
-from esd_ros.launcher import (
+from esd_ros.analysis.verify import verify_bag
+from esd_ros.bags.reader import BagReader, Keep
+from esd_ros.contract.exit_codes import EXIT_INTERRUPTED, EXIT_RUN_FAILED, EXIT_SAFE
+from esd_ros.contract.modes import RunMode
+from esd_ros.contract.topics import (
+    CLOCK,
+    CONTRACT_NODES,
+    EE_POSE,
+    ENDOSCOPE_PLANT,
+    JOINT_COMMAND,
+    JOINT_STATES,
+    RECORDER,
+    SAFETY_FILTER,
+    SCENARIO,
+    VELOCITY_CONTROLLER,
+)
+from esd_ros.core.scenario import resolve_scenario_path
+from esd_ros.launch.launcher import (
     START_ORDER,
     Launcher,
     LaunchOptions,
@@ -39,21 +54,6 @@ from esd_ros.launcher import (
     process_state,
     recorded_state_stamps,
 )
-from esd_ros.model.scenario import resolve_scenario_path
-from esd_ros.nodes.common import RunMode
-from esd_ros.topics import (
-    CLOCK,
-    CONTRACT_NODES,
-    EE_POSE,
-    ENDOSCOPE_PLANT,
-    JOINT_COMMAND,
-    JOINT_STATES,
-    RECORDER,
-    SAFETY_FILTER,
-    SCENARIO,
-    VELOCITY_CONTROLLER,
-)
-from esd_ros.verify import verify_bag
 
 SCENARIO_FILE = str(resolve_scenario_path('scenario1'))
 # What this 2-core machine sustains with five node processes: at 1 kHz their timers fall behind
@@ -177,7 +177,7 @@ def test_in_process_realtime_bag_ends_with_the_plant_s_last_tick(
     tmp_path: Path, record_at_publishers: bool,
 ) -> None:
     """The in-process realtime graph (esd sim): the bag holds every state, the plant's last too."""
-    from esd_ros.graph import GraphOptions, InProcessGraph
+    from esd_ros.ros.graph import GraphOptions, InProcessGraph
 
     options = GraphOptions(scenario=SCENARIO_FILE, bag=tmp_path / 'bag', mode=RunMode.REALTIME,
                            duration=IN_PROCESS_DURATION_S, rate_hz=REALTIME_RATE_HZ,

@@ -12,19 +12,19 @@ import math
 import numpy as np
 import pytest
 
-from esd_ros.model import cbf_filter
-from esd_ros.model import plant as plant_module
-from esd_ros.model.cbf_filter import CbfSafetyFilter, FilterResult, FilterStatus, SolverKind
-from esd_ros.model.limits import (
+from esd_ros.core import cbf_filter
+from esd_ros.core import plant as plant_module
+from esd_ros.core.cbf_filter import CbfSafetyFilter, FilterResult, FilterStatus, SolverKind
+from esd_ros.core.limits import (
     JointLimitedRobot,
     enforce_state,
     guard_effort,
     saturate_effort,
 )
-from esd_ros.model.planner import ReferencePath
-from esd_ros.model.plant import EndoscopePlant, PlantState, tip_angular_velocity
-from esd_ros.model.robot import EndoscopeRobot, JointLimits
-from esd_ros.model.safe_set import BarrierSpec, ConstraintActivation, ConstraintKind, SafeSet
+from esd_ros.core.planner import ReferencePath
+from esd_ros.core.plant import EndoscopePlant, PlantState, tip_angular_velocity
+from esd_ros.core.robot import EndoscopeRobot, JointLimits
+from esd_ros.core.safe_set import BarrierSpec, ConstraintActivation, ConstraintKind, SafeSet
 
 LIMITS = JointLimits()
 SAMPLES = 300

@@ -11,21 +11,21 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from esd_ros.messages import fill_pose, fill_twist
-from esd_ros.model.cbf_filter import FilterStatus
-from esd_ros.model.limits import (
+from esd_ros.core.cbf_filter import FilterStatus
+from esd_ros.core.limits import (
     JointLimitedRobot,
     enforce_state,
     guard_effort,
     saturate_effort,
 )
-from esd_ros.model.robot import JOINT_NAMES, JointLimits
-from esd_ros.model.scenario import ScenarioError
-from esd_ros.nodes.common import FilterNodeStatus, GuardedInput, RunMode
-from esd_ros.nodes.endoscope_plant import EndoscopePlantNode
-from esd_ros.nodes.planner import PlannerNode
-from esd_ros.nodes.safety_filter import SafetyFilterNode
-from esd_ros.nodes.velocity_controller import VelocityControllerNode
+from esd_ros.core.robot import JOINT_NAMES, JointLimits
+from esd_ros.core.scenario import ScenarioError
+from esd_ros.ros.messages import fill_pose, fill_twist
+from esd_ros.ros.nodes.common import FilterNodeStatus, GuardedInput, RunMode
+from esd_ros.ros.nodes.endoscope_plant import EndoscopePlantNode
+from esd_ros.ros.nodes.planner import PlannerNode
+from esd_ros.ros.nodes.safety_filter import SafetyFilterNode
+from esd_ros.ros.nodes.velocity_controller import VelocityControllerNode
 
 LOCKSTEP = Parameter('mode', value=RunMode.LOCKSTEP.value)
 SAFE_POSITION = (0.0075, 0.0, 0.032)   # scenario1: 4.5 mm outside the tumor's margin
@@ -118,7 +118,7 @@ def test_bad_scenario_parameter_is_a_clear_error(context, tmp_path) -> None:
 
 def test_node_executable_exits_2_on_a_bad_scenario(tmp_path, capsys) -> None:
     """Exit the planner executable with status 2 and the error on stderr."""
-    from esd_ros.nodes.planner import main
+    from esd_ros.ros.nodes.planner import main
 
     missing = tmp_path / 'missing.yaml'
     assert main(['planner', '--ros-args', '-p', f'scenario:={missing}']) == 2
@@ -403,7 +403,7 @@ def test_plant_node_enforces_the_limits(context) -> None:
 
 def test_topic_table_cadences_match_the_per_tick_and_latched_lists() -> None:
     """Derive the lockstep per-tick topics and the once-latched topics from the one table."""
-    from esd_ros.topics import (
+    from esd_ros.contract.topics import (
         LATCHED_TOPICS,
         MARKERS,
         PER_TICK_TOPICS,
@@ -423,7 +423,7 @@ def test_log_throttle_lets_one_message_through_per_period() -> None:
     """Pass the first message, hold the next ones until the period is over."""
     import time
 
-    from esd_ros.nodes.common import LogThrottle
+    from esd_ros.ros.nodes.common import LogThrottle
 
     throttle = LogThrottle(period_s=0.05)
     assert throttle.due()

@@ -9,8 +9,14 @@ import xml.etree.ElementTree as ElementTree
 
 from conftest import REPO_ROOT
 
-NODE_EXECUTABLES = {'planner', 'safety_filter', 'velocity_controller', 'endoscope_plant',
-                    'recorder'}
+from esd_ros.contract.registry import NODE_NAMES
+
+# The node registry is the one list: setup.py, the launcher, the launch file and params.yaml
+# follow it (this file checks the last three against it).
+NODE_EXECUTABLES = set(NODE_NAMES)
+assert NODE_EXECUTABLES == {'planner', 'safety_filter', 'velocity_controller', 'endoscope_plant',
+                            'recorder'}
+
 
 
 def _imported_ros_packages() -> set[str]:
@@ -53,7 +59,7 @@ def test_console_scripts_cover_every_node_and_esd() -> None:
     }
     assert set(scripts) == NODE_EXECUTABLES | {'esd'}
     for name in NODE_EXECUTABLES:
-        assert scripts[name] == f'esd_ros.nodes.{name}:main'
+        assert scripts[name] == f'esd_ros.ros.nodes.{name}:main'
     for value in scripts.values():
         module, function = value.split(':')
         assert callable(getattr(__import__(module, fromlist=[function]), function))

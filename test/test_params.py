@@ -25,13 +25,14 @@ from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
 import yaml
 
-from esd_ros.executors import ExecutorKind, make_executor
-from esd_ros.nodes.common import RunMode
-from esd_ros.nodes.endoscope_plant import EndoscopePlantNode
-from esd_ros.nodes.planner import PlannerNode
-from esd_ros.nodes.safety_filter import SafetyFilterNode
-from esd_ros.nodes.velocity_controller import VelocityControllerNode
-from esd_ros.topics import SAFE_TWIST, topic_qos
+from esd_ros.contract.modes import RunMode
+from esd_ros.contract.topics import SAFE_TWIST
+from esd_ros.ros.executors import ExecutorKind, make_executor
+from esd_ros.ros.nodes.endoscope_plant import EndoscopePlantNode
+from esd_ros.ros.nodes.planner import PlannerNode
+from esd_ros.ros.nodes.safety_filter import SafetyFilterNode
+from esd_ros.ros.nodes.velocity_controller import VelocityControllerNode
+from esd_ros.ros.qos import topic_qos
 
 PARAMS_FILE = REPO_ROOT / 'config' / 'params.yaml'
 LOCKSTEP = Parameter('mode', value=RunMode.LOCKSTEP.value)
@@ -130,7 +131,7 @@ def test_a_bad_override_at_start_is_refused_with_the_same_reason(context) -> Non
 
 def test_node_executable_exits_2_on_a_bad_parameter(capsys) -> None:
     """Exit the safety_filter executable with status 2 and the parameter named on stderr."""
-    from esd_ros.nodes.safety_filter import main
+    from esd_ros.ros.nodes.safety_filter import main
 
     assert main(['safety_filter', '--ros-args', '-p', 'alpha:=-1.0']) == 2
     assert 'alpha' in capsys.readouterr().err
@@ -235,7 +236,7 @@ def test_lockstep_plant_autostarts_only_once_the_loop_is_connected() -> None:
 def test_node_executable_runs_realtime_from_the_params_file() -> None:
     """Run `safety_filter --ros-args --params-file ... -p scenario:=...` until SIGINT: exit 0."""
     process = subprocess.Popen(
-        [sys.executable, '-m', 'esd_ros.nodes.safety_filter', '--ros-args',
+        [sys.executable, '-m', 'esd_ros.ros.nodes.safety_filter', '--ros-args',
          '--params-file', str(PARAMS_FILE), '-p', 'scenario:=scenario1',
          '--log-level', 'info'],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=dict(os.environ),

@@ -1,11 +1,11 @@
-"""Tests of esd_ros.model.planner: marking circle, classification, reference path, velocity."""
+"""Tests of esd_ros.core.planner: marking circle, classification, reference path, velocity."""
 
 import math
 
 import numpy as np
 import pytest
 
-from esd_ros.model.planner import (
+from esd_ros.core.planner import (
     PATH_TAIL_S,
     CutPlanner,
     ReferencePath,
@@ -17,7 +17,7 @@ from esd_ros.model.planner import (
     run_duration,
     tumor_marking_positions,
 )
-from esd_ros.model.scenario import load_scenario, scenario_from_dict
+from esd_ros.core.scenario import load_scenario, scenario_from_dict
 
 GEOMETRY_TOL = 1e-12  # m, on sub-centimetre coordinates built from a few float operations
 FD_STEP = 1e-4  # s, central differences of p_ref (speed ~2 mm/s: ~2e-7 m per step)

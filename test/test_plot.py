@@ -7,8 +7,8 @@ from pathlib import Path
 from conftest import REPO_ROOT
 import pytest
 
+from esd_ros.analysis.plots import PlotError, build_figure, expected_axes_count, read_series
 from esd_ros.cli import main as esd_main
-from esd_ros.plots import PlotError, build_figure, expected_axes_count, read_series
 
 REFERENCE = REPO_ROOT / 'bags' / 'reference'
 PNG_MAGIC = b'\x89PNG\r\n\x1a\n'
@@ -82,7 +82,7 @@ def _bad_bags(tmp_path: Path) -> dict[str, tuple[Path, str]]:
     from test_bag_reader import cut_bag, pose_topic, write_topics
     from test_verify import write_bag
 
-    from esd_ros.model.scenario import load_scenario
+    from esd_ros.core.scenario import load_scenario
 
     scenario = load_scenario('scenario1').to_yaml()
     nan = write_bag(tmp_path / 'nan', np.full((50, 3), np.nan), scenario)

@@ -1,5 +1,5 @@
 """
-Tests of esd_ros.model.qp_backends: the backends against the brute-force reference, the chain.
+Tests of esd_ros.core.qp_backends: the backends against the brute-force reference, the chain.
 
 Every available backend is asked directly (as the filter asks it) on the distributions of
 test_cbf_filter and test_qp_exact and compared with the brute-force KKT enumeration; infeasible
@@ -29,9 +29,9 @@ from test_cbf_filter import (
 )
 from test_qp_exact import SCALE, kkt_problems, normals
 
-from esd_ros.model import qp_backends
-from esd_ros.model.cbf_filter import CbfSafetyFilter, FilterStatus, SolverKind
-from esd_ros.model.qp_backends import (
+from esd_ros.core import qp_backends
+from esd_ros.core.cbf_filter import CbfSafetyFilter, FilterStatus, SolverKind
+from esd_ros.core.qp_backends import (
     BACKENDS,
     ENTRY_POINT_GROUP,
     FALLBACKS,

@@ -1,5 +1,5 @@
 """
-Tests of esd_ros.model.qp_exact against the brute-force reference and OSQP.
+Tests of esd_ros.core.qp_exact against the brute-force reference and OSQP.
 
 The distributions are those of test_cbf_filter (tips among random tumor margins and depth
 shells), plus problems built from a known KKT point with 1, 2 or 3 active rows among up to 8 (the
@@ -22,8 +22,8 @@ from test_cbf_filter import (
     speed_component,
 )
 
-from esd_ros.model.cbf_filter import CbfSafetyFilter, FilterStatus, SolverKind
-from esd_ros.model.qp_exact import (
+from esd_ros.core.cbf_filter import CbfSafetyFilter, FilterStatus, SolverKind
+from esd_ros.core.qp_exact import (
     ExactSolution,
     QpStatus,
     min_deviation_velocity,

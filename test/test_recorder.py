@@ -17,13 +17,14 @@ from rosbags.highlevel import AnyReader
 from std_msgs.msg import String
 import yaml
 
-from esd_ros.bag_writer import BagPathError
-from esd_ros.executors import ExecutorKind
-from esd_ros.graph import GraphOptions, InProcessGraph
-from esd_ros.messages import fill_pose
-from esd_ros.model.scenario import resolve_scenario_path
-from esd_ros.nodes.recorder import RecorderNode
-from esd_ros.topics import EE_POSE, SCENARIO, topic_qos
+from esd_ros.bags.writer import BagPathError
+from esd_ros.contract.topics import EE_POSE, SCENARIO
+from esd_ros.core.scenario import resolve_scenario_path
+from esd_ros.ros.executors import ExecutorKind
+from esd_ros.ros.graph import GraphOptions, InProcessGraph
+from esd_ros.ros.messages import fill_pose
+from esd_ros.ros.nodes.recorder import RecorderNode
+from esd_ros.ros.qos import topic_qos
 
 MESSAGES = 200
 DEADLINE_S = 10.0
@@ -142,7 +143,7 @@ def _recovered_messages(mcap_bytes: bytes) -> int:
 def test_sigkill_loses_at_most_the_flush_period(tmp_path: Path, monkeypatch) -> None:
     """Keep every message older than the flush period readable in the file, before any close."""
     from esd_ros import bag_writer as bag_writer_module
-    from esd_ros.bag_writer import BagWriter
+    from esd_ros.bags.writer import BagWriter
 
     clock = {'now': 100.0}
     monkeypatch.setattr(bag_writer_module.time, 'monotonic', lambda: clock['now'])
@@ -175,7 +176,7 @@ def test_recorder_process_closes_the_bag_on_signal(tmp_path: Path, context, sign
 
     bag = tmp_path / 'bag'
     process = subprocess.Popen(
-        [sys.executable, '-m', 'esd_ros.nodes.recorder', '--ros-args', '-p', f'bag:={bag}',
+        [sys.executable, '-m', 'esd_ros.ros.nodes.recorder', '--ros-args', '-p', f'bag:={bag}',
          '-p', f'topics:=[{EE_POSE}]'],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )

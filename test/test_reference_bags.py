@@ -6,11 +6,11 @@ from conftest import REPO_ROOT
 import numpy as np
 import pytest
 
-from esd_ros.bag_reader import read_run
+from esd_ros.analysis.verify import verify_bag
+from esd_ros.bags.reader import read_run
 from esd_ros.cli import main as esd_main
-from esd_ros.model.scenario import load_scenario
-from esd_ros.model.sim import simulate
-from esd_ros.verify import verify_bag
+from esd_ros.core.scenario import load_scenario
+from esd_ros.core.sim import simulate
 
 REFERENCE = REPO_ROOT / 'bags' / 'reference'
 SCENARIOS = ('scenario1', 'scenario2', 'scenario3', 'scenario4')

@@ -18,18 +18,10 @@ from rclpy.serialization import serialize_message
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray, String
 
-from esd_ros.bag_reader import TopicInfo, iter_messages, read_run
-from esd_ros.bag_writer import BagWriter
+from esd_ros.bags.reader import TopicInfo, iter_messages, read_run
+from esd_ros.bags.writer import BagWriter
 from esd_ros.cli import main as esd_main
-from esd_ros.messages import fill_pose
-from esd_ros.replay import (
-    REPLAY_QUEUE_DEPTH,
-    BagReplayer,
-    ReplayOptions,
-    playback_offsets,
-    replay_qos,
-)
-from esd_ros.topics import (
+from esd_ros.contract.topics import (
     CLOCK,
     EE_POSE,
     JOINT_COMMAND,
@@ -37,7 +29,15 @@ from esd_ros.topics import (
     MARKERS,
     REFERENCE_PATH,
     SCENARIO,
-    topic_qos,
+)
+from esd_ros.ros.messages import fill_pose
+from esd_ros.ros.qos import topic_qos
+from esd_ros.ros.replay import (
+    REPLAY_QUEUE_DEPTH,
+    BagReplayer,
+    ReplayOptions,
+    playback_offsets,
+    replay_qos,
 )
 
 TICKS = 300

@@ -1,5 +1,5 @@
 """
-Tests of esd_ros.model.robot: kinematics, dynamics, energy, URDF and a Pinocchio cross-check.
+Tests of esd_ros.core.robot: kinematics, dynamics, energy, URDF and a Pinocchio cross-check.
 
 Tolerances (all verified with margin):
 
@@ -27,7 +27,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from esd_ros.model.robot import (
+from esd_ros.core.robot import (
     JOINT_NAMES,
     EndoscopeRobot,
     JointLimits,
@@ -575,7 +575,7 @@ def test_parameters_validation_and_geometry_consistency() -> None:
 
 
 def test_module_imports_neither_rclpy_nor_sympy() -> None:
-    code = ('import sys, esd_ros.model.robot; '
+    code = ('import sys, esd_ros.core.robot; '
             "assert not {'rclpy', 'sympy'} & set(sys.modules), sorted(sys.modules)")
     env = dict(os.environ, PYTHONPATH=str(REPO_ROOT))
     subprocess.run([sys.executable, '-c', code], check=True, cwd=REPO_ROOT, env=env)

@@ -1,4 +1,4 @@
-"""Tests of esd_ros.model.safe_set: barrier values, gradients and the depth latch."""
+"""Tests of esd_ros.core.safe_set: barrier values, gradients and the depth latch."""
 
 import math
 from types import SimpleNamespace
@@ -8,7 +8,7 @@ from hypothesis import strategies as st
 import numpy as np
 import pytest
 
-from esd_ros.model.safe_set import (
+from esd_ros.core.safe_set import (
     BarrierSpec,
     ConstraintActivation,
     ConstraintKind,

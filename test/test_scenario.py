@@ -1,4 +1,4 @@
-"""Tests of esd_ros.model.scenario: bundled scenarios, round trips and every rejection path."""
+"""Tests of esd_ros.core.scenario: bundled scenarios, round trips and every rejection path."""
 
 import copy
 import math
@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 import yaml
 
-from esd_ros.model.bounds import MAX_SCENARIO_FILE_BYTES, MAX_YAML_DEPTH, MAX_YAML_NODES
-from esd_ros.model.scenario import (
+from esd_ros.core.bounds import MAX_SCENARIO_FILE_BYTES, MAX_YAML_DEPTH, MAX_YAML_NODES
+from esd_ros.core.scenario import (
     DEFAULT_CLEARANCE,
     DEFAULT_NORMAL,
     MAX_PROBLEM_CHARS,
@@ -157,7 +157,7 @@ def _long_slow_path(data):
     data['speed'] = 1e-5
 
 
-# Bounds, strings and what the robot can do (esd_ros.model.bounds; check_feasible).
+# Bounds, strings and what the robot can do (esd_ros.core.bounds; check_feasible).
 BOUNDED = [
     # names and strings
     ('name-with-path', text_replaced('name: base', 'name: ../../escape'), 'name'),

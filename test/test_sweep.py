@@ -9,8 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from esd_ros.analysis.verify import verify_bag
 from esd_ros.cli import main as esd_main
-from esd_ros.sweep import (
+from esd_ros.studies.sweep import (
     DOMAIN_ID_COUNT,
     SweepRow,
     build_table,
@@ -21,7 +22,6 @@ from esd_ros.sweep import (
     velocity_loop_rate,
     write_json,
 )
-from esd_ros.verify import verify_bag
 
 PERIOD_S = 1e-3
 TOLERANCE_M = 1e-6

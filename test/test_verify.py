@@ -11,11 +11,7 @@ import pytest
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
-from esd_ros.cli import main as esd_main
-from esd_ros.exit_codes import EXIT_INCOMPLETE, EXIT_SAFE, EXIT_UNSAFE, EXIT_UNVERIFIABLE
-from esd_ros.model.planner import CutPlanner, circle_basis, marking_plane_normal
-from esd_ros.model.scenario import load_scenario
-from esd_ros.verify import (
+from esd_ros.analysis.verify import (
     StampedSeries,
     Verdict,
     alpha_in_force,
@@ -25,6 +21,10 @@ from esd_ros.verify import (
     verify_bag,
     verify_trajectory,
 )
+from esd_ros.cli import main as esd_main
+from esd_ros.contract.exit_codes import EXIT_INCOMPLETE, EXIT_SAFE, EXIT_UNSAFE, EXIT_UNVERIFIABLE
+from esd_ros.core.planner import CutPlanner, circle_basis, marking_plane_normal
+from esd_ros.core.scenario import load_scenario
 
 TYPESTORE = get_typestore(Stores.ROS2_KILTED)
 POSE_TYPE = 'geometry_msgs/msg/PoseStamped'
@@ -466,7 +466,7 @@ def test_non_finite_and_implausible_samples_are_never_judged_silently() -> None:
 
 def test_a_plant_run_until_stopped_claims_no_length() -> None:
     """Judge the start and the gaps of a realtime run without a duration, not its end."""
-    from esd_ros.verify import RecordingFacts
+    from esd_ros.analysis.verify import RecordingFacts
 
     scenario = load_scenario('scenario1')
     positions = cut_around_target(scenario.tumors[0].margin + 5e-4)[:3000]

@@ -25,9 +25,9 @@ from rosbags.typesys import Stores, get_typestore
 from test_bag_reader import cut_bag, pose_message
 import yaml
 
-from esd_ros.bag_reader import BagReader
+from esd_ros.bags.reader import BagReader
 from esd_ros.cli import main as esd_main
-from esd_ros.exit_codes import (
+from esd_ros.contract.exit_codes import (
     EXIT_BAD_INPUT,
     EXIT_INCOMPLETE,
     EXIT_SAFE,
@@ -35,7 +35,7 @@ from esd_ros.exit_codes import (
     EXIT_UNSAFE,
     EXIT_UNVERIFIABLE,
 )
-from esd_ros.model.scenario import ScenarioError, load_scenario, parse_scenario
+from esd_ros.core.scenario import ScenarioError, load_scenario, parse_scenario
 
 TYPESTORE = get_typestore(Stores.ROS2_KILTED)
 REFERENCE = REPO_ROOT / 'bags' / 'reference' / 'scenario1'
@@ -479,8 +479,8 @@ def live_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Run scenario 1 for 1 s, setting alpha and kd at tick 300 as `ros2 param set` would."""
     from rclpy.parameter import Parameter
 
-    from esd_ros.graph import GraphOptions, InProcessGraph
-    from esd_ros.model.scenario import resolve_scenario_path
+    from esd_ros.core.scenario import resolve_scenario_path
+    from esd_ros.ros.graph import GraphOptions, InProcessGraph
 
     bag = tmp_path_factory.mktemp('live') / 'bag'
     options = GraphOptions(scenario=str(resolve_scenario_path('scenario1')), bag=bag,

@@ -24,22 +24,22 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from esd_ros.executors import ExecutorKind, make_executor
-from esd_ros.messages import fill_pose, fill_twist, stamp_to_ns
-from esd_ros.model.robot import JOINT_NAMES
-from esd_ros.nodes.common import FilterNodeStatus
-from esd_ros.nodes.endoscope_plant import EndoscopePlantNode
-from esd_ros.nodes.safety_filter import SafetyFilterNode
-from esd_ros.nodes.velocity_controller import VelocityControllerNode
-from esd_ros.topics import (
+from esd_ros.contract.topics import (
     DESIRED_TWIST,
     EE_POSE,
     JOINT_COMMAND,
     JOINT_STATES,
     SAFE_TWIST,
     TOPICS,
-    topic_qos,
 )
+from esd_ros.core.robot import JOINT_NAMES
+from esd_ros.ros.executors import ExecutorKind, make_executor
+from esd_ros.ros.messages import fill_pose, fill_twist, stamp_to_ns
+from esd_ros.ros.nodes.common import FilterNodeStatus
+from esd_ros.ros.nodes.endoscope_plant import EndoscopePlantNode
+from esd_ros.ros.nodes.safety_filter import SafetyFilterNode
+from esd_ros.ros.nodes.velocity_controller import VelocityControllerNode
+from esd_ros.ros.qos import topic_qos
 
 # The defaults pinned here (the nodes are not told them): 1 kHz, a 50 ms input timeout, a 2 ms
 # command hold.

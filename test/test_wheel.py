@@ -19,7 +19,7 @@ import zipfile
 from conftest import REPO_ROOT
 import pytest
 
-from esd_ros.launcher import START_ORDER
+from esd_ros.launch.launcher import START_ORDER
 
 PACKAGE = 'esd_ros'
 VERSION = metadata.version(PACKAGE)
@@ -77,8 +77,8 @@ def test_wheel_ships_the_ament_index_marker_package_xml_and_data(wheel: zipfile.
     assert f'{data}/{AMENT_MARKER}' in names
     missing = [path for path in SHARE_FILES if f'{data}/share/{PACKAGE}/{path}' not in names]
     assert not missing, f'the wheel lacks share/{PACKAGE}/ {missing}'
-    assert f'{PACKAGE}/launcher.py' in names
-    assert all(f'{PACKAGE}/nodes/{name}.py' in names for name in START_ORDER)
+    assert f'{PACKAGE}/launch/launcher.py' in names
+    assert all(f'{PACKAGE}/ros/nodes/{name}.py' in names for name in START_ORDER)
     assert not any(name.startswith('test/') for name in names)
 
 
@@ -96,7 +96,7 @@ def test_wheel_declares_an_entry_point_per_node(wheel: zipfile.ZipFile) -> None:
             scripts[name] = target
     assert set(scripts) == set(START_ORDER) | {'esd'}
     for name in START_ORDER:
-        assert scripts[name] == f'{PACKAGE}.nodes.{name}:main'
+        assert scripts[name] == f'{PACKAGE}.ros.nodes.{name}:main'
 
 
 def test_colcon_build_installs_the_executables_where_ros2_run_looks(tmp_path: Path) -> None:
@@ -126,7 +126,8 @@ def test_colcon_build_installs_the_executables_where_ros2_run_looks(tmp_path: Pa
     environment.pop('ESD_ROS_SHARE', None)
     # Every module the executables need comes from the install, not from this work tree (an
     # editable install of it would otherwise fill in what the install lacks).
-    modules = [f'{PACKAGE}.nodes.{name}' for name in START_ORDER] + [f'{PACKAGE}.launcher']
+    modules = ([f'{PACKAGE}.ros.nodes.{name}' for name in START_ORDER]
+               + [f'{PACKAGE}.launch.launcher'])
     located = _run([sys.executable, '-c', 'import importlib, sys\n'
                     'for name in sys.argv[1:]:\n'
                     '    print(importlib.import_module(name).__file__)', *modules],

@@ -13,7 +13,7 @@ from esd_ros.commands.common import EXIT_BAD_INPUT, EXIT_SAFE, error
 
 def command_bench(args: argparse.Namespace) -> int:
     """Measure every figure; print the table, or one JSON object as the last line of stdout."""
-    from esd_ros.bench import format_table, run_bench
+    from esd_ros.studies.bench import format_table, run_bench
 
     def progress(text: str) -> None:
         print(text, file=sys.stderr, flush=True)

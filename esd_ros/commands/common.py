@@ -10,7 +10,7 @@ from pathlib import Path
 import sys
 from typing import Any, NoReturn
 
-from esd_ros.exit_codes import (  # noqa: F401 - re-exported for the subcommands
+from esd_ros.contract.exit_codes import (  # noqa: F401 - re-exported for the subcommands
     EXIT_BAD_INPUT,
     EXIT_INCOMPLETE,
     EXIT_INTERRUPTED,
@@ -111,8 +111,8 @@ def rate_problem(rate_hz: float) -> str | None:
     :param rate_hz: the plant (and node) rate (Hz).
     :return: None when usable, else what is wrong.
     """
-    from esd_ros.model.bounds import MAX_RATE_HZ, MIN_RATE_HZ
-    from esd_ros.model.timebase import period_ns
+    from esd_ros.core.bounds import MAX_RATE_HZ, MIN_RATE_HZ
+    from esd_ros.core.timebase import period_ns
 
     if not (math.isfinite(rate_hz) and MIN_RATE_HZ <= rate_hz <= MAX_RATE_HZ):
         return f'must be in {MIN_RATE_HZ:g}..{MAX_RATE_HZ:g} Hz, got {rate_hz:g}'
@@ -130,7 +130,7 @@ def duration_problem(duration_s: float) -> str | None:
     :param duration_s: the run length (s).
     :return: None when usable, else what is wrong.
     """
-    from esd_ros.model.bounds import MAX_DURATION_S
+    from esd_ros.core.bounds import MAX_DURATION_S
 
     if not (math.isfinite(duration_s) and 0.0 < duration_s <= MAX_DURATION_S):
         return f'must be > 0 and <= {MAX_DURATION_S:g} s, got {duration_s:g}'
@@ -173,10 +173,10 @@ def check_run_input(args: argparse.Namespace) -> RunInput:
     """
     Check everything a run is given before any node starts (bad input: exit 2, nothing made).
 
-    The numbers against esd_ros.model.bounds (the ranges the nodes enforce): ``--rate`` (and a
+    The numbers against esd_ros.core.bounds (the ranges the nodes enforce): ``--rate`` (and a
     whole-nanosecond period), ``--duration``, ``--alpha`` and the scenario's alpha at that rate;
     the scenario file (schema, bounds and what the robot can do, see
-    :func:`esd_ros.model.scenario.check_feasible`); the bag path (printable, new, its parent
+    :func:`esd_ros.core.scenario.check_feasible`); the bag path (printable, new, its parent
     writable; by default ``bags/<scenario name>-<UTC stamp>``). Only then are the bag's parent
     directories created; the bag itself is the recorder's.
 
@@ -185,10 +185,10 @@ def check_run_input(args: argparse.Namespace) -> RunInput:
     :raises BadRunInput: after printing what is wrong on one line (file or argument, field,
         problem).
     """
-    from esd_ros.bag_writer import BagPathError, check_bag_path
-    from esd_ros.model.bounds import check_alpha
-    from esd_ros.model.defaults import DEFAULT_ALPHA
-    from esd_ros.model.scenario import ScenarioError, load_scenario, resolve_scenario_path
+    from esd_ros.bags.writer import BagPathError, check_bag_path
+    from esd_ros.core.bounds import check_alpha
+    from esd_ros.core.defaults import DEFAULT_ALPHA
+    from esd_ros.core.scenario import ScenarioError, load_scenario, resolve_scenario_path
 
     problem = rate_problem(args.rate)
     if problem is not None:
@@ -285,12 +285,12 @@ def default_bag_path(scenario_name: str, *, root: Path = DEFAULT_BAG_ROOT) -> Pa
     Choose the default bag directory of a run.
 
     :param scenario_name: the scenario's name (a file-name-safe word, see
-        :data:`esd_ros.model.scenario.NAME_PATTERN`).
+        :data:`esd_ros.core.scenario.NAME_PATTERN`).
     :param root: where run bags go.
     :return: ``bags/<scenario>-<UTC timestamp>`` (with a suffix if that exists already).
     :raises ValueError: for a name that would put the bag anywhere but directly under ``root``.
     """
-    from esd_ros.model.scenario import NAME_PATTERN
+    from esd_ros.core.scenario import NAME_PATTERN
 
     if not NAME_PATTERN.fullmatch(scenario_name):
         raise ValueError(f'scenario name {scenario_name[:MAX_ARGUMENT_QUOTE]!r} is no file name')
@@ -316,7 +316,7 @@ def print_verdict(report: Any, bag: Path, *, interrupted: bool, stopped: str) ->
     :return: 130 when interrupted, else the verdict's status as `esd verify` returns it (0 SAFE,
         1 UNSAFE, 4 INCOMPLETE, 5 UNVERIFIABLE, 6 TASK_NOT_DONE).
     """
-    from esd_ros.verify import format_report
+    from esd_ros.analysis.verify import format_report
 
     print(format_report(report))
     print(f'bag: {bag}')
@@ -344,9 +344,9 @@ def add_run_arguments(parser: argparse.ArgumentParser, *, default_mode: str) -> 
                         "default: the scenario's, or path time + 2 s")
     parser.add_argument('--alpha', type=number, default=None,
                         help="CBF gain in 1/s (default: the scenario's; at most "
-                        'esd_ros.model.bounds.alpha_limit at the rate)')
+                        'esd_ros.core.bounds.alpha_limit at the rate)')
     parser.add_argument('--bag', default=None,
                         help='output bag directory (default: bags/<scenario>-<UTC timestamp>)')
     parser.add_argument('--rate', type=number, default=1000.0,
-                        help='plant rate in Hz (default 1000; within esd_ros.model.bounds, a '
+                        help='plant rate in Hz (default 1000; within esd_ros.core.bounds, a '
                         'whole-nanosecond period)')

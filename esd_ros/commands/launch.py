@@ -33,7 +33,7 @@ def fault_argument(text: str) -> Any:
     :return: the FaultSpec.
     :raises argparse.ArgumentTypeError: naming the spec and what is wrong.
     """
-    from esd_ros.launcher import parse_fault
+    from esd_ros.launch.launcher import parse_fault
 
     try:
         return parse_fault(text)
@@ -106,10 +106,10 @@ def _report(bag: Path, result: Any, mode: Any, rate_hz: float, *,
     :param failed: whether the graph failed during the run (exit 3 whatever the verdict).
     :return: the exit status.
     """
-    from esd_ros.bag_reader import BagReadError
-    from esd_ros.launcher import format_timing, measure_timing
-    from esd_ros.nodes.common import RunMode
-    from esd_ros.verify import verify_bag
+    from esd_ros.analysis.verify import verify_bag
+    from esd_ros.bags.reader import BagReadError
+    from esd_ros.contract.modes import RunMode
+    from esd_ros.launch.launcher import format_timing, measure_timing
 
     try:
         report = verify_bag(bag)
@@ -154,7 +154,7 @@ def _refusal(lines: Any) -> str:
 
 def command_launch(args: argparse.Namespace) -> int:
     """Run one process per node, record the bag, stop everything in order, print the verdict."""
-    from esd_ros.nodes.common import RunMode
+    from esd_ros.contract.modes import RunMode
 
     mode = RunMode.parse(args.mode)
     faults = list(args.fault or [])
@@ -166,13 +166,13 @@ def command_launch(args: argparse.Namespace) -> int:
     effective, bag = checked.scenario, checked.bag
     duration = args.duration
     if duration is None and mode is RunMode.REALTIME:
-        from esd_ros.model.planner import CutPlanner
+        from esd_ros.core.planner import CutPlanner
 
         duration = CutPlanner(effective).duration
     if not _check_faults(faults, duration, mode is RunMode.REALTIME):
         return EXIT_BAD_INPUT
 
-    from esd_ros.launcher import Launcher, LaunchError, LaunchOptions, NodeDiedError
+    from esd_ros.launch.launcher import Launcher, LaunchError, LaunchOptions, NodeDiedError
 
     options = LaunchOptions(
         scenario=str(checked.scenario_path.resolve()),
@@ -222,7 +222,7 @@ def register(commands: argparse._SubParsersAction) -> None:
 
     :param commands: the `esd` sub-parsers.
     """
-    from esd_ros.launcher import DEFAULT_LIVENESS_TIMEOUT_S
+    from esd_ros.core.defaults import DEFAULT_LIVENESS_TIMEOUT_S
 
     launch = commands.add_parser(
         'launch', help='run the graph as one OS process per node, record, verify',

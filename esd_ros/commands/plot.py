@@ -24,8 +24,8 @@ def default_output(bags: list[str]) -> Path:
 
 def command_plot(args: argparse.Namespace) -> int:
     """Read the bags, draw the figure, write the PNG."""
-    from esd_ros.bag_reader import BagReadError
-    from esd_ros.plots import PlotError, plot_bags
+    from esd_ros.analysis.plots import PlotError, plot_bags
+    from esd_ros.bags.reader import BagReadError
 
     output = Path(args.output) if args.output else default_output(args.bags)
     if output.suffix.lower() != '.png':

@@ -23,8 +23,8 @@ def command_replay(args: argparse.Namespace) -> int:
     from rclpy.context import Context
     from rclpy.signals import SignalHandlerOptions
 
-    from esd_ros.bag_reader import BagReadError
-    from esd_ros.replay import BagReplayer, ReplayError, ReplayOptions
+    from esd_ros.bags.reader import BagReadError
+    from esd_ros.ros.replay import BagReplayer, ReplayError, ReplayOptions
 
     options = ReplayOptions(
         rate=args.rate,

@@ -49,8 +49,8 @@ def tip_velocity_error_bound(scenario: object, spec: object, kd: np.ndarray) -> 
     :param kd: the controller's per-joint gains.
     :return: e_max (m/s) = max over the path's waypoints of sum_i ||J e_i|| D_i / kd_i.
     """
-    from esd_ros.model.planner import reference_waypoints
-    from esd_ros.model.robot import EndoscopeRobot
+    from esd_ros.core.planner import reference_waypoints
+    from esd_ros.core.robot import EndoscopeRobot
 
     robot = EndoscopeRobot()
     joint_error = np.asarray(spec.torque_bound) / kd  # per-joint velocity error bound
@@ -70,7 +70,7 @@ def _argument_problem(args: argparse.Namespace) -> str | None:
     """
     import math
 
-    from esd_ros.model.bounds import MAX_SPEED_M_S
+    from esd_ros.core.bounds import MAX_SPEED_M_S
 
     if not 1 <= args.seeds <= MAX_SEEDS:
         return f'--seeds: must be in 1..{MAX_SEEDS}, got {args.seeds}'
@@ -95,11 +95,7 @@ def _argument_problem(args: argparse.Namespace) -> str | None:
 
 def command_robustness(args: argparse.Namespace) -> int:
     """Run the Monte Carlo study and print its table."""
-    from esd_ros.model.controller import DEFAULT_KD
-    from esd_ros.model.disturbance import DisturbanceSpecError, parse_disturbance
-    from esd_ros.model.scenario import ScenarioError, load_scenario
-    from esd_ros.model.sim import SimConfig, effective_alpha
-    from esd_ros.montecarlo import (
+    from esd_ros.analysis.montecarlo import (
         RANDOM_SCENARIOS,
         disturbed_run,
         random_run,
@@ -107,6 +103,10 @@ def command_robustness(args: argparse.Namespace) -> int:
         summarize_random,
         summarize_variants,
     )
+    from esd_ros.core.controller import DEFAULT_KD
+    from esd_ros.core.disturbance import DisturbanceSpecError, parse_disturbance
+    from esd_ros.core.scenario import ScenarioError, load_scenario
+    from esd_ros.core.sim import SimConfig, effective_alpha
 
     problem = _argument_problem(args)
     if problem is not None:
@@ -202,7 +202,7 @@ def register(commands: argparse._SubParsersAction) -> None:
                         help=f'number of seeded runs (default {DEFAULT_SEEDS})')
     parser.add_argument('--first-seed', type=int, default=0, help='first seed (default 0)')
     parser.add_argument('--disturbance', default='none',
-                        help='disturbance SPEC (see esd_ros/model/disturbance.py), e.g. '
+                        help='disturbance SPEC (see esd_ros/core/disturbance.py), e.g. '
                         "'torque=random:2e-5,2e-8,5e-9@5'")
     parser.add_argument('--duration', type=number, default=None,
                         help="run length in s (default: the scenario's)")

@@ -19,9 +19,9 @@ from esd_ros.commands.common import (
 
 def command_sim(args: argparse.Namespace) -> int:
     """Run the whole node graph in one process, record the bag, print the verdict."""
-    from esd_ros.executors import ExecutorKind
-    from esd_ros.model.disturbance import DisturbanceSpecError, parse_disturbance
-    from esd_ros.nodes.common import RunMode
+    from esd_ros.contract.modes import RunMode
+    from esd_ros.core.disturbance import DisturbanceSpecError, parse_disturbance
+    from esd_ros.ros.executors import ExecutorKind
 
     try:
         disturbance = parse_disturbance(args.disturbance)
@@ -34,8 +34,8 @@ def command_sim(args: argparse.Namespace) -> int:
         return EXIT_BAD_INPUT
     effective, bag = checked.scenario, checked.bag
 
-    from esd_ros.graph import GraphError, GraphOptions, InProcessGraph
-    from esd_ros.verify import BagReadError, verify_bag
+    from esd_ros.analysis.verify import BagReadError, verify_bag
+    from esd_ros.ros.graph import GraphError, GraphOptions, InProcessGraph
 
     options = GraphOptions(
         scenario=str(checked.scenario_path),
@@ -106,6 +106,6 @@ def register(commands: argparse._SubParsersAction) -> None:
                      help='rclpy executor (default events, driven by spin_once)')
     sim.add_argument('--disturbance', default='none',
                      help="plant disturbance SPEC, e.g. 'torque=random:2e-5,2e-8,5e-9@5;seed=1' "
-                     '(esd_ros/model/disturbance.py); recorded in the bag')
+                     '(esd_ros/core/disturbance.py); recorded in the bag')
     sim.add_argument('--verbose', action='store_true', help="show the nodes' info logs")
     sim.set_defaults(handler=command_sim)

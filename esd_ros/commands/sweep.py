@@ -70,7 +70,7 @@ def _argument_problem(args: argparse.Namespace, alphas: list[float]) -> str | No
     :param alphas: the distinct alphas, in order.
     :return: None when every argument is usable, else the one-line message.
     """
-    from esd_ros.model.bounds import check_alpha
+    from esd_ros.core.bounds import check_alpha
 
     problem = rate_problem(args.rate)
     if problem is not None:
@@ -101,10 +101,10 @@ def _argument_problem(args: argparse.Namespace, alphas: list[float]) -> str | No
 
 def command_sweep(args: argparse.Namespace) -> int:
     """Run the sweep, print the table, write the bags, the JSON and the figures."""
-    from esd_ros.model.planner import CutPlanner
-    from esd_ros.model.scenario import ScenarioError, load_scenario, resolve_scenario_path
-    from esd_ros.model.timebase import period_ns, tick_count
-    from esd_ros.sweep import (
+    from esd_ros.core.planner import CutPlanner
+    from esd_ros.core.scenario import ScenarioError, load_scenario, resolve_scenario_path
+    from esd_ros.core.timebase import period_ns, tick_count
+    from esd_ros.studies.sweep import (
         ProgressLine,
         SweepJob,
         build_table,
@@ -185,15 +185,15 @@ def _write_figures(rows: list, overlay: Path, directory: Path, scenario: str) ->
     :param scenario: the scenario's name.
     :return: whether the figures were written.
     """
-    from esd_ros.bag_reader import BagReadError
-    from esd_ros.plots import (
+    from esd_ros.analysis.plots import (
         PlotError,
         build_dip_figure,
         build_figure,
         read_series,
         save_figure,
     )
-    from esd_ros.sweep import build_alpha_figure
+    from esd_ros.bags.reader import BagReadError
+    from esd_ros.studies.sweep import build_alpha_figure
 
     alpha_figure, dip_figure = directory / ALPHA_FIGURE_FILE, directory / DIP_FIGURE_FILE
     done = sorted((row for row in rows if row.error is None), key=lambda row: row.alpha)
@@ -232,7 +232,7 @@ def register(commands: argparse._SubParsersAction) -> None:
     sweep.add_argument('scenario', help='scenario file or bundled name (scenario1..scenario4)')
     sweep.add_argument('--alpha', type=number, nargs='+', required=True,
                        metavar='A', help='CBF gains to run (1/s; each at most '
-                       'esd_ros.model.bounds.alpha_limit at the rate)')
+                       'esd_ros.core.bounds.alpha_limit at the rate)')
     sweep.add_argument('--jobs', type=positive_int, default=None,
                        help='runs at a time (default: min(runs, CPU count))')
     sweep.add_argument('--duration', type=number, default=None,

@@ -11,8 +11,8 @@ from esd_ros.commands.common import EXIT_BAD_INPUT, error
 
 def command_verify(args: argparse.Namespace) -> int:
     """Verify a bag offline; print the table or one JSON object."""
-    from esd_ros.model.scenario import ScenarioError, load_scenario
-    from esd_ros.verify import BagReadError, format_report, verify_bag
+    from esd_ros.analysis.verify import BagReadError, format_report, verify_bag
+    from esd_ros.core.scenario import ScenarioError, load_scenario
 
     try:
         scenario = load_scenario(args.scenario) if args.scenario else None

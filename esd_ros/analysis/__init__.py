@@ -1,0 +1,1 @@
+"""ROS-free analysis: verification, figures, the Monte Carlo maths."""

@@ -1,0 +1,25 @@
+"""How a graph runs: lockstep (simulated time) or realtime (fixed-rate timers)."""
+
+from __future__ import annotations
+
+import enum
+
+
+class RunMode(enum.Enum):
+    LOCKSTEP = 'lockstep'  # simulated time: the plant steps when this tick's command arrived
+    REALTIME = 'realtime'  # fixed-rate timers on the node clock
+
+    @classmethod
+    def parse(cls, text: str) -> RunMode:
+        """
+        Parse a run mode name.
+
+        :param text: 'lockstep' or 'realtime'.
+        :return: the mode.
+        :raises ValueError: naming the accepted values.
+        """
+        try:
+            return cls(text)
+        except ValueError as err:
+            accepted = ', '.join(mode.value for mode in cls)
+            raise ValueError(f'mode must be one of {accepted}, got {text!r}') from err

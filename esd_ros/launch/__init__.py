@@ -1,0 +1,1 @@
+"""The multi-process launcher (one OS process per node)."""

@@ -1,1 +1,0 @@
-"""Pure-numpy model of the paper's system (no ROS)."""

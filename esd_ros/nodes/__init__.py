@@ -1,1 +1,0 @@
-"""rclpy node shells over esd_ros.model, one node per module."""

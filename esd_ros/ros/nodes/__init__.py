@@ -1,0 +1,1 @@
+"""rclpy node shells over esd_ros.core, one node per module."""

@@ -1,0 +1,1 @@
+"""What drives whole graphs: sweeps and benchmarks."""
