@@ -142,7 +142,7 @@ def _recovered_messages(mcap_bytes: bytes) -> int:
 
 def test_sigkill_loses_at_most_the_flush_period(tmp_path: Path, monkeypatch) -> None:
     """Keep every message older than the flush period readable in the file, before any close."""
-    from esd_ros import bag_writer as bag_writer_module
+    from esd_ros.bags import writer as bag_writer_module
     from esd_ros.bags.writer import BagWriter
 
     clock = {'now': 100.0}
