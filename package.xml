@@ -23,6 +23,7 @@
   <exec_depend>rosgraph_msgs</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
+  <exec_depend>python3-pydantic</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-osqp-pip</exec_depend>
   <exec_depend>python3-rosbags-pip</exec_depend>
@@ -30,6 +31,8 @@
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-hypothesis</test_depend>
+  <test_depend>python3-jsonschema</test_depend>
+  <test_depend>python3-mypy</test_depend>
   <test_depend>ament_lint_auto</test_depend>
 
   <export>

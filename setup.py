@@ -64,6 +64,7 @@ setup(
         'rosbags>=0.11.9,<0.12',
         'mcap>=1.2,<2',
         'PyYAML>=6.0,<7',
+        'pydantic>=2.6,<3',
         'matplotlib>=3.7,<4',
     ]
     + ([] if USE_SYSTEM_ROS else ROS_WHEELS),
@@ -71,6 +72,8 @@ setup(
         'test': [
             'pytest>=8',
             'hypothesis>=6.100',
+            # test/test_schema.py: the bundled scenarios against config/scenario.schema.json
+            'jsonschema>=4.18',
             'pin>=3.0',
             'ruff>=0.6',
             # test/test_wheel.py: build the wheel offline, and a colcon workspace build
@@ -80,6 +83,9 @@ setup(
             'colcon-ros>=0.4',
             # test/test_layers.py: the layers contract (.importlinter)
             'import-linter>=2.0',
+            # test/test_typing.py: mypy over the package (pinned to a minor: a newer mypy may
+            # report new kinds of error)
+            'mypy>=2.4,<2.5',
             'quadprog>=0.1.11',
         ],
         'quadprog': ['quadprog>=0.1.11'],

@@ -243,16 +243,17 @@ def test_a_node_refusing_after_the_check_is_bad_input_and_leaves_no_bag(
     """Map an exception while the graph is built (the recorder's bag open) to exit 2, no bag."""
     from rclpy.exceptions import InvalidParameterValueException
 
-    import esd_ros.ros.graph as graph
+    import esd_ros.ros.nodes.planner as planner_module
 
     opened: list[str] = []
 
-    class RefusingPlanner:
-        def __init__(self, **_: object) -> None:
+    class RefusingPlanner(planner_module.PlannerNode):
+        def __init__(self, **_: object) -> None:  # noqa: D107 - refuses before Node.__init__
             opened.extend(_tree(workdir))   # the recorder, built first, has opened its bag
             raise InvalidParameterValueException('duration', 1e9, 'out of range\nsecond line')
 
-    monkeypatch.setattr(graph, 'PlannerNode', RefusingPlanner)
+    # The graph builds each node from the registry's module and class name.
+    monkeypatch.setattr(planner_module, 'PlannerNode', RefusingPlanner)
     line = _refused(capsys, ['scenario1', '--duration', '0.1'])
     assert 'a node refused the run before it started: InvalidParameterValueException' in line
     assert 'out of range second line' in line

@@ -22,9 +22,9 @@ from esd_ros.bags.reader import (
     BagReadError,
     Keep,
     leading_stamps_ns,
-    read_run,
     stamped_vectors,
 )
+from esd_ros.bags.signals import load_signals
 
 TYPESTORE = get_typestore(Stores.ROS2_KILTED)
 POSE_TYPE = 'geometry_msgs/msg/PoseStamped'
@@ -264,7 +264,7 @@ time.sleep(60)
         os.kill(process.pid, signal.SIGKILL)
         process.wait()
     assert not (bag / 'metadata.yaml').exists()
-    run = read_run(bag)
+    run = load_signals(bag)
     assert run.truncated
     count = len(run.pose_stamps_ns)
     # Whole chunks reached the disk, the last one (still in the writer's memory) did not.
@@ -296,7 +296,7 @@ def test_bare_mcap_with_ros2msg_schemas(tmp_path: Path) -> None:
         writer.finish()
     reader = BagReader(path)
     assert reader.layout is BagLayout.MCAP_FILE
-    run = read_run(path)
+    run = load_signals(path)
     assert not run.truncated
     assert run.scenario_text == 'hello'
     assert run.message_counts == {'/ee_pose': 100, '/scenario': 1}

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from esd_ros.core import cbf_filter, qp_backends
+from esd_ros.core.barriers import DepthShellBarrier, TumorMarginBarrier
 from esd_ros.core.cbf_filter import (
     DEFAULT_SOLVER,
     CbfSafetyFilter,
@@ -25,7 +26,7 @@ from esd_ros.core.cbf_filter import (
     SolverKind,
 )
 from esd_ros.core.qp_exact import ExactSolution, QpStatus
-from esd_ros.core.safe_set import BarrierSpec, ConstraintKind, SafeSet
+from esd_ros.core.safe_set import SafeSet
 
 CONSTRAINT_TOLERANCE = 1e-9  # m/s, the filter's guarantee on every active constraint
 MATCH_TOLERANCE = 1e-9  # m/s, agreement with the brute-force reference
@@ -116,25 +117,25 @@ def barrier_problems(draw, allow_depth=True, max_tumors=4):
     :return: (safe_set, position, values, gradients, active).
     """
     position = np.array(draw(st.tuples(*[st.floats(-0.05, 0.05)] * 3)))
-    specs = []
+    barriers = []
     for index in range(draw(st.integers(1, max_tumors))):
         distance = draw(st.floats(1e-3, 0.02))
         margin = distance * draw(st.floats(0.05, 1.0))  # h = distance - margin >= 0
         center = position - distance * unit(draw(direction))
-        specs.append(BarrierSpec(f'tumor/t{index}', ConstraintKind.TUMOR, tuple(center), margin))
+        barriers.append(TumorMarginBarrier(f'tumor/t{index}', tuple(center), margin))
     depth_state = draw(st.sampled_from(['none', 'inside', 'latched_outside', 'not_entered']))
     if not allow_depth:
         depth_state = 'none'
     if depth_state != 'none':
-        host = specs[draw(st.integers(0, len(specs) - 1))]
+        host = barriers[draw(st.integers(0, len(barriers) - 1))]
         distance = float(np.linalg.norm(position - np.array(host.center)))
         if depth_state == 'inside':
             shell = distance * draw(st.floats(1.0, 2.0))  # h >= 0
         else:
             shell = distance * draw(st.floats(0.5, 0.999))  # h < 0: left the shell
         shell = max(shell, host.radius * 1.01)
-        specs.append(BarrierSpec('depth/host', ConstraintKind.DEPTH, host.center, shell))
-    safe_set = SafeSet(specs)
+        barriers.append(DepthShellBarrier('depth/host', host.center, shell))
+    safe_set = SafeSet(barriers)
     values, gradients = safe_set.evaluate(position)
     active = np.ones(safe_set.size, dtype=bool)
     if depth_state == 'not_entered' and values[-1] < 0:
@@ -301,22 +302,21 @@ def test_conflicting_constraints_hold(axis, depths, distance, desired, alpha, ex
     # The tip is inside two opposite margins: one requires moving along +axis, the other -axis.
     axis = unit(axis)
     position = np.zeros(3)
-    specs = [
-        BarrierSpec('tumor/plus', ConstraintKind.TUMOR, tuple(distance * axis),
-                    distance * (1 + depths[0])),
-        BarrierSpec('tumor/minus', ConstraintKind.TUMOR, tuple(-distance * axis),
-                    distance * (1 + depths[1])),
+    barriers = [
+        TumorMarginBarrier('tumor/plus', tuple(distance * axis), distance * (1 + depths[0])),
+        TumorMarginBarrier('tumor/minus', tuple(-distance * axis), distance * (1 + depths[1])),
     ]
     rng = np.random.default_rng(seed)
     for index in range(extra):
         center = rng.normal(size=3) * 0.02
-        specs.append(BarrierSpec(f'tumor/x{index}', ConstraintKind.TUMOR, tuple(center),
-                                 0.5 * float(np.linalg.norm(center))))
-    values, gradients = SafeSet(specs).evaluate(position)
-    active = np.ones(len(specs), dtype=bool)
+        barriers.append(TumorMarginBarrier(f'tumor/x{index}', tuple(center),
+                                           0.5 * float(np.linalg.norm(center))))
+    values, gradients = SafeSet(barriers).evaluate(position)
+    active = np.ones(len(barriers), dtype=bool)
     assert brute_force_qp(np.array(desired), values, gradients, active, alpha) is None
     for solver in SOLVERS:
-        result = make_filter(len(specs), alpha, solver).filter(desired, values, gradients, active)
+        safe_filter = make_filter(len(barriers), alpha, solver)
+        result = safe_filter.filter(desired, values, gradients, active)
         assert result.status in HOLDS
         assert np.array_equal(result.safe_velocity, np.zeros(3))
         assert np.all(np.isfinite(result.safe_velocity))
@@ -326,11 +326,11 @@ def test_conflicting_constraints_hold(axis, depths, distance, desired, alpha, ex
 @pytest.mark.parametrize('solver', SOLVERS)
 def test_tumor_and_depth_with_inverted_radii_hold(solver):
     # A (mis-configured) depth shell smaller than the margin: both rows violated, opposite.
-    specs = [
-        BarrierSpec('tumor/a', ConstraintKind.TUMOR, (0.0, 0.0, 0.0), 0.01),
-        BarrierSpec('depth/a', ConstraintKind.DEPTH, (0.0, 0.0, 0.0), 0.004),
+    barriers = [
+        TumorMarginBarrier('tumor/a', (0.0, 0.0, 0.0), 0.01),
+        DepthShellBarrier('depth/a', (0.0, 0.0, 0.0), 0.004),
     ]
-    values, gradients = SafeSet(specs).evaluate((0.006, 0.0, 0.0))
+    values, gradients = SafeSet(barriers).evaluate((0.006, 0.0, 0.0))
     result = make_filter(2, 1.0, solver).filter([1e-3, 0.0, 0.0], values, gradients,
                                                 [True, True])
     assert result.status in HOLDS
@@ -344,14 +344,12 @@ def test_degenerate_corner_matches_the_reference(clearance, solver):
     # cone, OSQP's dual is degenerate and ADMM converges slowly; the refinement must still give
     # the exact answer.
     position = np.array([0.001, -0.002, 0.003])
-    specs = []
+    barriers = []
     for index, heading in enumerate([(1, 0, 0), (-0.5, 0.8, 0.1), (-0.4, -0.7, 0.6)]):
         center = position - 0.01 * unit(heading)
-        specs.append(BarrierSpec(f'tumor/t{index}', ConstraintKind.TUMOR, tuple(center),
-                                 0.01 - clearance))
-    specs.append(BarrierSpec('depth/t0', ConstraintKind.DEPTH, specs[0].center,
-                             0.01 + clearance))
-    values, gradients = SafeSet(specs).evaluate(position)
+        barriers.append(TumorMarginBarrier(f'tumor/t{index}', tuple(center), 0.01 - clearance))
+    barriers.append(DepthShellBarrier('depth/t0', barriers[0].center, 0.01 + clearance))
+    values, gradients = SafeSet(barriers).evaluate(position)
     active = np.ones(4, dtype=bool)
     for desired in ([-3e-3, 1e-3, 2e-3], [2e-3, -1e-3, -4e-3], [0.0, 0.0, -1e-2]):
         desired = np.array(desired)
@@ -726,6 +724,27 @@ def test_constructor_validation(kwargs, error):
         CbfSafetyFilter(arguments.pop('num_constraints'), **arguments)
 
 
+def test_num_constraints_accepts_numpy_integers():
+    safe_filter = CbfSafetyFilter(np.int64(2), alpha=1.0)
+    assert safe_filter.num_constraints == 2 and type(safe_filter.num_constraints) is int
+    with pytest.raises(TypeError):
+        CbfSafetyFilter(np.bool_(True), alpha=1.0)
+
+
+def test_filter_runs_on_a_safe_set_of_protocol_barriers():
+    """The filter only sees the safe set's arrays: any barrier kind works through it."""
+    margin = TumorMarginBarrier('tumor/a', (0.0, 0.0, 0.0), 0.003)
+    shell = DepthShellBarrier('depth/a', (0.0, 0.0, 0.0), 0.006)
+    safe_set = SafeSet([margin, shell])
+    position = (0.004, 0.0, 0.0)  # 1 mm outside the margin, 2 mm inside the shell
+    values, gradients = safe_set.evaluate(position)
+    safe_filter = CbfSafetyFilter(safe_set.size, alpha=1.0)
+    result = safe_filter.filter([-0.01, 0.0, 0.0], values, gradients, np.array([True, True]))
+    assert result.status is FilterStatus.ACTIVE
+    # Towards the tumor: clipped to -alpha h of the margin (1 mm at 1/s).
+    np.testing.assert_allclose(result.safe_velocity, [-1e-3, 0.0, 0.0], rtol=0, atol=1e-12)
+
+
 def test_solver_names_parse():
     assert SolverKind.parse('exact') is SolverKind.EXACT
     assert SolverKind.parse(SolverKind.OSQP) is SolverKind.OSQP
@@ -807,7 +826,7 @@ def closed_loop_min_barrier(safe_filter, *, delta, alpha, steps=3000, dt=1e-3):
     discrete run is at least as safe as the continuous bound says.
     """
     del alpha  # the filter holds it
-    safe_set = SafeSet([BarrierSpec('tumor/t', ConstraintKind.TUMOR, (0.0, 0.0, 0.0), 3e-3)])
+    safe_set = SafeSet([TumorMarginBarrier('tumor/t', (0.0, 0.0, 0.0), 3e-3)])
     position = np.array([6e-3, 0.0, 0.0])
     lowest = math.inf
     for _ in range(steps):

@@ -86,10 +86,10 @@ def test_sim_with_overrides_records_the_effective_scenario(
     assert str(bag) in out
     report = verify_bag(bag)
     assert report.samples == 501
-    from esd_ros.bags.reader import read_run
+    from esd_ros.bags.signals import load_signals
     from esd_ros.core.scenario import parse_scenario
 
-    recorded = parse_scenario(read_run(bag).scenario_text)
+    recorded = parse_scenario(load_signals(bag).scenario_text)
     assert recorded.alpha == 0.7
     assert recorded.duration == 0.5
 
@@ -187,3 +187,30 @@ def test_sigkill_leaves_a_bag_that_verifies_as_truncated(
     capsys.readouterr()
     assert esd_main(['verify', str(bag)]) == 4
     assert 'TRUNCATED' in capsys.readouterr().out
+
+
+def test_schema_prints_the_scenario_json_schema(capsys: pytest.CaptureFixture[str]) -> None:
+    """Exit 0 with the JSON Schema of a scenario file (and nothing else) on stdout."""
+    import json
+
+    capsys.readouterr()
+    assert esd_main(['schema']) == 0
+    captured = capsys.readouterr()
+    schema = json.loads(captured.out)
+    assert schema['title'] == 'esd_ros scenario'
+    assert set(schema['required']) == {'name', 'start', 'speed', 'tumors'}
+    assert captured.err == ''
+
+
+@pytest.mark.parametrize('where', ['missing-directory', 'a-directory'])
+def test_schema_refuses_an_unwritable_output(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], where: str
+) -> None:
+    """Exit 2 with one line naming the path when -o cannot be written."""
+    output = tmp_path / 'nowhere' / 'schema.json' if where == 'missing-directory' else tmp_path
+    capsys.readouterr()
+    assert esd_main(['schema', '-o', str(output)]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == ''
+    assert len(captured.err.splitlines()) == 1
+    assert captured.err.startswith(f"esd: error: '{output}': cannot write the schema: ")

@@ -45,6 +45,7 @@ from esd_ros.contract.topics import (
     SAFETY_FILTER,
     VELOCITY_CONTROLLER,
 )
+from esd_ros.core.barriers import depth_label
 from esd_ros.core.bounds import stable_gains
 from esd_ros.core.controller import DEFAULT_KD
 from esd_ros.core.safe_set import SafeSet, activation_mask_over_time
@@ -219,6 +220,35 @@ def test_the_fault_moment_is_an_approach_to_a_small_margin() -> None:
     enforced = activation_mask_over_time(SafeSet.from_scenario(scenario), values)[-1]
     nearest = np.where(enforced, values[-1], np.inf).min()
     assert 0.0 < nearest < SMALL_H_M
+
+
+def test_the_fault_sweep_enforces_what_the_filter_enforces() -> None:
+    """
+    At each fault time of the pure sweep, h is the smallest h the filter's rule enforces.
+
+    The sweep latches the depth shell as the filter does (ConstraintActivation): not before the
+    tip first enters it (h < 0 there is not a hazard), always after.
+    """
+    from esd_ros.core.faults import FaultStage, fault_sweep
+
+    every = 25
+    scenario = load_scenario(SCENARIO)
+    config = dataclasses.replace(LOOP, duration=SEARCH_S)
+    nominal = simulate(scenario, config)
+    outcomes = fault_sweep(scenario, FaultStage.SAFETY_FILTER, config=config, nominal=nominal,
+                           every_ticks=every)
+    safe_set = SafeSet.from_scenario(scenario)
+    values = nominal.barrier_values
+    enforced = activation_mask_over_time(safe_set, values)
+    ticks = [tick for tick in range(1, len(nominal.time_ns) - 1) if tick % every == 0]
+    in_force = np.where(enforced, values, np.inf)[ticks]
+    np.testing.assert_allclose([outcome.h_at_fault for outcome in outcomes],
+                               in_force.min(axis=1), rtol=0.0, atol=1e-15)
+    # Both sides of the latch are exercised: the shell outside (h < 0, not enforced), then the
+    # shell holding the smallest h.
+    shell = safe_set.labels.index(depth_label(scenario.depth.tumor))
+    assert (values[ticks, shell] < 0.0).any() and not enforced[ticks][0, shell]
+    assert (np.argmin(in_force, axis=1) == shell).any()
 
 
 @pytest.mark.parametrize('node', NODES)

@@ -7,7 +7,7 @@ from collections import defaultdict
 import numpy as np
 import pytest
 
-from esd_ros.analysis.verify import verify_bag
+from esd_ros.analysis.verify import verify_bag, verify_trajectory
 from esd_ros.bags.reader import iter_messages
 from esd_ros.contract.topics import (
     DIAGNOSTICS,
@@ -103,13 +103,19 @@ def test_node_graph_equals_pure_numpy_sim(graph_runs, scenario: str) -> None:
     assert deviation <= EQUIVALENCE_TOLERANCE_M
 
 
-def test_larger_alpha_is_less_conservative(graph_runs) -> None:
-    """Reproduce the paper: on scenario 1, alpha 0.2, 0.4, 1.0 give strictly decreasing min h."""
+def test_larger_alpha_is_less_conservative() -> None:
+    """
+    Reproduce the paper: on scenario 1, alpha 0.2, 0.4, 1.0 give strictly decreasing min h.
+
+    On the pure loop, which the graph equals to 1e-9 m (tested above): two more full graph runs
+    would add ~40 s and test nothing the equivalence does not.
+    """
+    scenario = load_scenario('scenario1')
     minima = []
     for alpha in (0.2, 0.4, 1.0):
-        bag, _ = graph_runs.get('scenario1', alpha=alpha if alpha != 0.4 else None)
-        report = verify_bag(bag)
-        assert report.safe
+        trajectory = simulate(scenario, SimConfig(alpha=alpha))
+        report = verify_trajectory(scenario, trajectory.time_ns, trajectory.tip_positions)
+        assert report.safe, alpha
         minima.append(report.constraints[0].min_value)
     assert all(value >= 0.0 for value in minima), minima
     assert minima[0] > minima[1] > minima[2], minima

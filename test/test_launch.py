@@ -82,14 +82,17 @@ def _assert_all_gone(pids: dict[str, int | None]) -> None:
 def test_expected_endpoints_follow_the_contract() -> None:
     """Expect each started node's endpoints only; lockstep adds every sim-time /clock reader."""
     before_plant = expected_endpoints(START_ORDER[:-1], RunMode.REALTIME)
-    publishers, subscribers = before_plant[EE_POSE]
-    assert publishers == frozenset()            # the plant is not running yet
-    assert subscribers == {'planner', 'safety_filter', RECORDER}
-    assert before_plant[JOINT_COMMAND] == ({VELOCITY_CONTROLLER}, {RECORDER})
+    assert before_plant[EE_POSE].publishers == ()     # the plant is not running yet
+    assert set(before_plant[EE_POSE].subscribers) == {'planner', 'safety_filter', RECORDER}
+    assert before_plant[JOINT_COMMAND].publishers == (VELOCITY_CONTROLLER,)
+    assert before_plant[JOINT_COMMAND].subscribers == (RECORDER,)
     everything = expected_endpoints(START_ORDER, RunMode.LOCKSTEP)
-    assert everything[CLOCK] == ({ENDOSCOPE_PLANT}, set(CONTRACT_NODES) - {ENDOSCOPE_PLANT})
-    assert everything[JOINT_COMMAND][1] == {ENDOSCOPE_PLANT, RECORDER}
-    assert expected_endpoints(START_ORDER, RunMode.REALTIME)[CLOCK][1] == {RECORDER}
+    assert everything[CLOCK].publishers == (ENDOSCOPE_PLANT,)
+    # The recorder twice: it records /clock, and its own clock reads it.
+    assert sorted(everything[CLOCK].subscribers) == sorted(
+        [*(set(CONTRACT_NODES) - {ENDOSCOPE_PLANT}), RECORDER])
+    assert set(everything[JOINT_COMMAND].subscribers) == {ENDOSCOPE_PLANT, RECORDER}
+    assert expected_endpoints(START_ORDER, RunMode.REALTIME)[CLOCK].subscribers == (RECORDER,)
 
 
 def test_commands_run_the_node_executables_with_the_params_file(tmp_path: Path) -> None:

@@ -14,6 +14,7 @@ import pytest
 
 from esd_ros.core import cbf_filter
 from esd_ros.core import plant as plant_module
+from esd_ros.core.barriers import DepthShellBarrier, TumorMarginBarrier
 from esd_ros.core.cbf_filter import CbfSafetyFilter, FilterResult, FilterStatus, SolverKind
 from esd_ros.core.limits import (
     JointLimitedRobot,
@@ -24,7 +25,7 @@ from esd_ros.core.limits import (
 from esd_ros.core.planner import ReferencePath
 from esd_ros.core.plant import EndoscopePlant, PlantState, tip_angular_velocity
 from esd_ros.core.robot import EndoscopeRobot, JointLimits
-from esd_ros.core.safe_set import BarrierSpec, ConstraintActivation, ConstraintKind, SafeSet
+from esd_ros.core.safe_set import ConstraintActivation, SafeSet
 
 LIMITS = JointLimits()
 SAMPLES = 300
@@ -205,8 +206,8 @@ def test_reference_samples_are_the_elementwise_formula():
 
 def test_activation_mask_is_a_fresh_copy_and_latches_once():
     safe_set = SafeSet([
-        BarrierSpec('tumor/a', ConstraintKind.TUMOR, (0.0, 0.0, 0.0), 0.001),
-        BarrierSpec('depth/a', ConstraintKind.DEPTH, (0.0, 0.0, 0.0), 0.005),
+        TumorMarginBarrier('tumor/a', (0.0, 0.0, 0.0), 0.001),
+        DepthShellBarrier('depth/a', (0.0, 0.0, 0.0), 0.005),
     ])
     activation = ConstraintActivation(safe_set)
     first = activation.update(np.array([0.01, -0.005]))

@@ -11,6 +11,7 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
+from esd_ros.contract.modes import RunMode
 from esd_ros.core.cbf_filter import FilterStatus
 from esd_ros.core.limits import (
     JointLimitedRobot,
@@ -20,11 +21,11 @@ from esd_ros.core.limits import (
 )
 from esd_ros.core.robot import JOINT_NAMES, JointLimits
 from esd_ros.core.scenario import ScenarioError
+from esd_ros.ros.guards import GuardedInput
 from esd_ros.ros.messages import fill_pose, fill_twist
-from esd_ros.ros.nodes.common import FilterNodeStatus, GuardedInput, RunMode
 from esd_ros.ros.nodes.endoscope_plant import EndoscopePlantNode
 from esd_ros.ros.nodes.planner import PlannerNode
-from esd_ros.ros.nodes.safety_filter import SafetyFilterNode
+from esd_ros.ros.nodes.safety_filter import FilterNodeStatus, SafetyFilterNode
 from esd_ros.ros.nodes.velocity_controller import VelocityControllerNode
 
 LOCKSTEP = Parameter('mode', value=RunMode.LOCKSTEP.value)
@@ -423,7 +424,7 @@ def test_log_throttle_lets_one_message_through_per_period() -> None:
     """Pass the first message, hold the next ones until the period is over."""
     import time
 
-    from esd_ros.ros.nodes.common import LogThrottle
+    from esd_ros.ros.guards import LogThrottle
 
     throttle = LogThrottle(period_s=0.05)
     assert throttle.due()

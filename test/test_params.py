@@ -7,6 +7,7 @@ Also: config/params.yaml configures every node, as `esd launch` starts them
 
 from __future__ import annotations
 
+import importlib
 import math
 import os
 import signal
@@ -26,7 +27,9 @@ from rclpy.parameter_client import AsyncParameterClient
 import yaml
 
 from esd_ros.contract.modes import RunMode
-from esd_ros.contract.topics import SAFE_TWIST
+from esd_ros.contract.registry import NODE_NAMES, RunParameter
+from esd_ros.contract.registry import NODES as NODE_SPECS
+from esd_ros.contract.topics import RECORDER, SAFE_TWIST
 from esd_ros.ros.executors import ExecutorKind, make_executor
 from esd_ros.ros.nodes.endoscope_plant import EndoscopePlantNode
 from esd_ros.ros.nodes.planner import PlannerNode
@@ -37,12 +40,9 @@ from esd_ros.ros.qos import topic_qos
 PARAMS_FILE = REPO_ROOT / 'config' / 'params.yaml'
 LOCKSTEP = Parameter('mode', value=RunMode.LOCKSTEP.value)
 DEADLINE_S = 20.0
-NODES = {
-    'planner': PlannerNode,
-    'safety_filter': SafetyFilterNode,
-    'velocity_controller': VelocityControllerNode,
-    'endoscope_plant': EndoscopePlantNode,
-}
+# Every node of the registry, by its module and class (what setup.py and the launcher start).
+NODES = {spec.name: getattr(importlib.import_module(spec.module), spec.class_name)
+         for spec in NODE_SPECS}
 
 
 def _set(node: Node, name: str, value: object):  # noqa: ANN202 - SetParametersResult
@@ -176,24 +176,40 @@ def _values(block: dict) -> dict:
     return block['ros__parameters']
 
 
-@pytest.mark.parametrize('name', sorted(NODES))
-def test_params_file_configures_each_node(name: str) -> None:
-    """Start each node from config/params.yaml, with the values of its block (realtime)."""
+def test_params_file_has_one_block_per_registered_node() -> None:
+    """config/params.yaml configures exactly the registry's nodes: none missing, none unknown."""
+    blocks = yaml.safe_load(PARAMS_FILE.read_text(encoding='utf-8'))
+    assert sorted(blocks) == sorted(NODE_NAMES)
+
+
+@pytest.mark.parametrize('name', NODE_NAMES)
+def test_params_file_configures_each_node(name: str, tmp_path) -> None:
+    """Start each registered node from config/params.yaml: every key is a parameter it has."""
+    spec = next(spec for spec in NODE_SPECS if spec.name == name)
     expected = _values(yaml.safe_load(PARAMS_FILE.read_text(encoding='utf-8'))[name])
+    overrides = ['-p', 'autostart:=false']
+    if spec.takes(RunParameter.SCENARIO):
+        overrides += ['-p', 'scenario:=scenario1']
+    if spec.takes(RunParameter.BAG):
+        overrides += ['-p', f'bag:={tmp_path / "bag"}']
     context = Context()
-    rclpy.init(args=['--ros-args', '--params-file', str(PARAMS_FILE),
-                     '-p', 'scenario:=scenario1', '-p', 'autostart:=false'], context=context)
+    rclpy.init(args=['--ros-args', '--params-file', str(PARAMS_FILE), *overrides],
+               context=context)
     try:
         node = NODES[name](context=context)
         try:
             for key, value in expected.items():
-                if key in ('scenario', 'autostart'):
+                if key in ('scenario', 'autostart', 'bag'):
                     continue
+                assert node.has_parameter(key), f'{name}: params.yaml sets unknown {key!r}'
                 actual = node.get_parameter(key).value
                 assert list(actual) == value if isinstance(value, list) else actual == value, key
-            assert node.settings.mode is RunMode.REALTIME
-            if name != 'velocity_controller':
+            if spec.takes(RunParameter.LOOP):
+                assert node.settings.mode is RunMode.REALTIME
+            if spec.takes(RunParameter.SCENARIO):
                 assert node.get_parameter('scenario').value == 'scenario1'
+            if name == RECORDER:
+                node.close()
         finally:
             node.destroy_node()
     finally:

@@ -2,13 +2,35 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 from conftest import REPO_ROOT
+import numpy as np
 import pytest
 
-from esd_ros.analysis.plots import PlotError, build_figure, expected_axes_count, read_series
+from esd_ros.analysis.plots import (
+    DIP_HALF_WINDOW_S,
+    MARGIN_LEGEND,
+    BarrierLook,
+    PlotError,
+    barrier_looks,
+    build_dip_figure,
+    build_figure,
+    expected_axes_count,
+    read_series,
+    shape_drawing,
+)
 from esd_ros.cli import main as esd_main
+from esd_ros.contract.units import MM_PER_M
+from esd_ros.core.barriers import (
+    BarrierKind,
+    BarrierTypeError,
+    LatchRule,
+    Sphere,
+    SphereBarrier,
+    TumorMarginBarrier,
+)
 
 REFERENCE = REPO_ROOT / 'bags' / 'reference'
 PNG_MAGIC = b'\x89PNG\r\n\x1a\n'
@@ -50,6 +72,71 @@ def test_figure_has_the_papers_panels(scenario4_run) -> None:  # noqa: ANN001
     # h drawn is h of the recorded tip: its minimum is the verifier's
     assert scenario4_run.report.safe
     assert scenario4_run.barrier.shape == (scenario4_run.report.samples, 3)
+
+
+def test_barriers_are_drawn_from_their_shapes(scenario4_run) -> None:  # noqa: ANN001
+    """Margins as dashed circles named after their tumors, the shell a ring around its margin."""
+    looks = barrier_looks(scenario4_run.scenario)
+    assert [barrier.label for barrier, _ in looks] == list(scenario4_run.labels)
+    assert [look.legend for _, look in looks] == [MARGIN_LEGEND, None, 'depth shell R = 4.5 mm']
+    assert [look.caption for _, look in looks] == [
+        'target (remove)\nr = 3 mm', 'preserved (preserve)\nr = 2.5 mm', None]
+    target, _, shell = (barrier for barrier, _ in looks)
+    assert looks[2][1].hole == target.shape and shell.shape.center == target.shape.center
+    top = build_figure([scenario4_run]).get_axes()[0]
+    ring = next(patch for patch in top.patches if type(patch).__name__ == 'Wedge')
+    assert (ring.r, ring.width) == pytest.approx((4.5, 1.5))
+    circles = [patch for patch in top.patches if type(patch).__name__ == 'Circle']
+    assert sorted(circle.radius for circle in circles) == pytest.approx([2.5, 3.0])
+    assert {text.get_text() for text in top.texts} >= {'target (remove)\nr = 3 mm'}
+
+
+def test_any_sphere_barrier_is_drawn_and_an_unknown_shape_is_named() -> None:
+    """A keep-in sphere around nothing is a full disc; a shape with no drawing is refused."""
+    from matplotlib.figure import Figure
+
+    ax = Figure().add_subplot()
+    region = SphereBarrier('region', (0.0, 0.0, 0.0), 0.01, BarrierKind.KEEP_IN, LatchRule.ALWAYS)
+    shape_drawing(region).top(ax, region.shape, BarrierLook(region.kind, legend='region'))
+    (disc,) = ax.patches
+    assert disc.width is None and disc.r == pytest.approx(10.0)
+    assert shape_drawing(TumorMarginBarrier('tumor/a', (0.0, 0.0, 0.0), 0.001)).size(
+        Sphere((0.0, 0.0, 0.0), 0.001)) == '1 mm'
+
+    @dataclass(frozen=True)
+    class Plane:
+        normal: tuple[float, float, float]
+
+    @dataclass(frozen=True)
+    class Wall(SphereBarrier):
+        @property
+        def shape(self) -> Plane:  # type: ignore[override] - a shape plots has no drawing for
+            return Plane((0.0, 0.0, 1.0))
+
+    wall = Wall('wall', (0.0, 0.0, 0.0), 0.01, BarrierKind.KEEP_OUT, LatchRule.ALWAYS)
+    with pytest.raises(BarrierTypeError, match="'wall': no drawing for shape Plane"):
+        shape_drawing(wall)
+
+
+def test_dip_figure_projects_on_the_barriers_gradient(scenario4_run) -> None:  # noqa: ANN001
+    """Around scenario 4's minimum (the depth shell) the safe velocity is projected inwards."""
+    figure = build_dip_figure([scenario4_run])
+    normal = figure.get_axes()[1]
+    safe_line = next(line for line in normal.get_lines() if 'safe' in line.get_label())
+    column = scenario4_run.labels.index('depth/target')
+    values = np.where(scenario4_run.enforced, scenario4_run.barrier, np.inf)
+    index = int(np.argmin(values[:, column]))
+    assert int(np.argmin(values.min(axis=1))) == index   # the shell holds the run's minimum
+    center = np.asarray(scenario4_run.scenario.tumor('target').center)
+    tip_at = {int(t): i for i, t in enumerate(scenario4_run.pose_stamps_ns)}
+    safe = scenario4_run.safe
+    times = scenario4_run.seconds(safe) - scenario4_run.tip_times[index]
+    near = [k for k, t in enumerate(safe.stamps_ns)
+            if int(t) in tip_at and abs(times[k]) <= DIP_HALF_WINDOW_S]
+    offsets = scenario4_run.tip.values[[tip_at[int(safe.stamps_ns[k])] for k in near]] - center
+    inward = -offsets / np.linalg.norm(offsets, axis=1, keepdims=True)
+    expected = np.sum(inward * safe.values[near], axis=1) * MM_PER_M
+    np.testing.assert_allclose(safe_line.get_ydata(), expected, rtol=1e-12, atol=1e-15)
 
 
 def test_overlay_draws_one_path_per_bag(scenario4_run) -> None:  # noqa: ANN001

@@ -22,13 +22,14 @@ from rclpy.parameter import Parameter
 from esd_ros.analysis.verify import verify_bag
 from esd_ros.bags.reader import iter_messages
 from esd_ros.cli import main as esd_main
+from esd_ros.contract.modes import RunMode
 from esd_ros.contract.topics import DESIRED_TWIST, DIAGNOSTICS, EE_POSE, SAFE_TWIST
 from esd_ros.core.cbf_filter import CbfSafetyFilter, FilterStatus
 from esd_ros.core.safe_set import ConstraintActivation, SafeSet
 from esd_ros.core.scenario import load_scenario, resolve_scenario_path
 from esd_ros.ros.executors import ExecutorKind, make_executor
 from esd_ros.ros.graph import GraphOptions, InProcessGraph
-from esd_ros.ros.nodes.common import FixedRateTimer, RunMode, TickMonitor
+from esd_ros.ros.timing import FixedRateTimer, TickMonitor
 
 RATE_HZ = 1000.0
 REALTIME_S = 3.0

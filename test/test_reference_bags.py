@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from esd_ros.analysis.verify import verify_bag
-from esd_ros.bags.reader import read_run
+from esd_ros.bags.signals import load_signals
 from esd_ros.cli import main as esd_main
 from esd_ros.core.scenario import load_scenario
 from esd_ros.core.sim import simulate
@@ -35,7 +35,7 @@ def test_reference_bag_verifies_safe(name: str) -> None:
     assert report.safe
     assert all(c.min_value is not None and c.min_value > 0.0 for c in report.constraints)
     assert all(cut.swept_degrees > 350.0 for cut in report.cuts)
-    run = read_run(REFERENCE / name)
+    run = load_signals(REFERENCE / name)
     assert np.all(np.diff(run.pose_stamps_ns) == PLANT_PERIOD_NS)
     assert esd_main(['verify', str(REFERENCE / name)]) == 0
 
@@ -43,14 +43,14 @@ def test_reference_bag_verifies_safe(name: str) -> None:
 def test_reference_bag_replays_whole(capsys: pytest.CaptureFixture[str]) -> None:
     """`esd replay` republishes every message of a reference bag (fast, nobody listening)."""
     bag = REFERENCE / 'scenario2'
-    total = sum(read_run(bag).message_counts.values())
+    total = sum(load_signals(bag).message_counts.values())
     assert esd_main(['replay', str(bag), '--wait', '0', '--rate', str(REPLAY_RATE)]) == 0
     assert f'published {total} messages' in capsys.readouterr().out
 
 
 def test_reference_bag_is_what_the_code_computes() -> None:
     """The scenario 1 bag's tip path is the pure-numpy loop's (else: regenerate, bags/README)."""
-    run = read_run(REFERENCE / 'scenario1')
+    run = load_signals(REFERENCE / 'scenario1')
     trajectory = simulate(load_scenario('scenario1'))
     assert run.tip_positions.shape == trajectory.tip_positions.shape
     difference = float(np.abs(run.tip_positions - trajectory.tip_positions).max())

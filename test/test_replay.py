@@ -18,7 +18,8 @@ from rclpy.serialization import serialize_message
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray, String
 
-from esd_ros.bags.reader import TopicInfo, iter_messages, read_run
+from esd_ros.bags.reader import TopicInfo, iter_messages
+from esd_ros.bags.signals import load_signals
 from esd_ros.bags.writer import BagWriter
 from esd_ros.cli import main as esd_main
 from esd_ros.contract.topics import (
@@ -221,7 +222,7 @@ def test_recorded_graph_run_replays_whole(graph_runs) -> None:
 
     bag, _ = graph_runs.get('scenario3', duration=2.0, tag='-first')
     recorded = [message for _, _, message in iter_messages(bag, {EE_POSE})]
-    latched_counts = read_run(bag).message_counts
+    latched_counts = load_signals(bag).message_counts
     listener = Listener({EE_POSE: PoseStamped, SCENARIO: String, REFERENCE_PATH: PathMsg,
                          MARKERS: MarkerArray})
     try:

@@ -47,3 +47,30 @@ def test_bad_disturbance_is_bad_input(capsys) -> None:
     """Exit 2 naming the bad part of the SPEC."""
     assert esd_main(['robustness', 'scenario1', '--disturbance', 'noise=1']) == 2
     assert 'noise' in capsys.readouterr().err
+
+
+def test_stated_bound_scales_with_the_torque_and_is_what_the_study_reports(capsys) -> None:
+    """e_max is linear in the torque bound, zero without one; gamma = e_max / alpha."""
+    import numpy as np
+
+    from esd_ros.analysis.robustness import stated_bound, tip_velocity_error_bound
+    from esd_ros.core.controller import DEFAULT_KD
+    from esd_ros.core.disturbance import parse_disturbance
+    from esd_ros.core.scenario import load_scenario
+
+    scenario = load_scenario('scenario1')
+    kd = np.asarray(DEFAULT_KD)
+    single = tip_velocity_error_bound(scenario, parse_disturbance(STRONG), kd)
+    double = tip_velocity_error_bound(
+        scenario, parse_disturbance('torque=sine:0,3e-6,3e-6@0.3'), kd)
+    assert single > 0.0
+    assert double == pytest.approx(2.0 * single, rel=1e-12)
+    assert tip_velocity_error_bound(scenario, parse_disturbance('none'), kd) == 0.0
+    bound = stated_bound(scenario, parse_disturbance(STRONG), kd)
+    assert bound.gamma == pytest.approx(single / bound.alpha, rel=1e-15)
+    assert esd_main(['robustness', 'scenario1', '--seeds', '1', '--duration', '0.5',
+                     '--disturbance', STRONG, '--jobs', '1', '--json']) == 0
+    result = _last_json(capsys)
+    assert result['tip_velocity_error_bound_m_s'] == single
+    assert result['gamma_m'] == bound.gamma
+    assert result['robust_margin_m_s'] == single

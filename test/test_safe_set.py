@@ -8,13 +8,17 @@ from hypothesis import strategies as st
 import numpy as np
 import pytest
 
-from esd_ros.core.safe_set import (
-    BarrierSpec,
-    ConstraintActivation,
-    ConstraintKind,
-    SafeSet,
-    activation_mask_over_time,
+from esd_ros.contract.errors import EsdError
+from esd_ros.core.barriers import (
+    BarrierKind,
+    DepthShellBarrier,
+    InvalidBarrierError,
+    LatchRule,
+    Sphere,
+    SphereBarrier,
+    TumorMarginBarrier,
 )
+from esd_ros.core.safe_set import ConstraintActivation, SafeSet, activation_mask_over_time
 
 FD_STEP = 1e-7  # m, central-difference step (rounding error ~1e-16 / 1e-7 ~ 1e-9)
 FD_TOLERANCE = 1e-6  # agreement of finite-difference and analytic gradients
@@ -23,6 +27,7 @@ EXAMPLES = 200
 coordinate = st.floats(-0.05, 0.05, allow_nan=False, allow_infinity=False)
 point = st.tuples(coordinate, coordinate, coordinate)
 radius = st.floats(1e-4, 0.03, allow_nan=False, allow_infinity=False)
+ORIGIN = (0.0, 0.0, 0.0)
 
 
 def tumor(name, center, margin):
@@ -37,18 +42,19 @@ def two_tumor_scenario(depth=None):
 
 
 def random_safe_set(rng, count):
-    specs = []
+    barriers = []
     for index in range(count):
-        kind = ConstraintKind.TUMOR if rng.random() < 0.6 else ConstraintKind.DEPTH
-        specs.append(
-            BarrierSpec(
-                label=f'{kind.value}/t{index}',
-                kind=kind,
+        # The draws in this order (kind, centre, radius): the examples stay the same.
+        margin = rng.random() < 0.6
+        barrier_class = TumorMarginBarrier if margin else DepthShellBarrier
+        barriers.append(
+            barrier_class(
+                label=f'{"tumor" if margin else "depth"}/t{index}',
                 center=tuple(rng.uniform(-0.03, 0.03, 3)),
                 radius=float(rng.uniform(0.002, 0.03)),
             )
         )
-    return SafeSet(specs)
+    return SafeSet(barriers)
 
 
 # --- values and gradients ------------------------------------------------------------------
@@ -57,9 +63,9 @@ def random_safe_set(rng, count):
 def test_values_and_gradients_by_hand():
     safe_set = SafeSet(
         [
-            BarrierSpec('tumor/a', ConstraintKind.TUMOR, (0.0, 0.0, 0.0), 0.01),
-            BarrierSpec('depth/a', ConstraintKind.DEPTH, (0.0, 0.0, 0.0), 0.06),
-            BarrierSpec('tumor/b', ConstraintKind.TUMOR, (0.03, 0.04, 0.01), 0.002),
+            TumorMarginBarrier('tumor/a', (0.0, 0.0, 0.0), 0.01),
+            DepthShellBarrier('depth/a', (0.0, 0.0, 0.0), 0.06),
+            TumorMarginBarrier('tumor/b', (0.03, 0.04, 0.01), 0.002),
         ]
     )
     values, gradients = safe_set.evaluate([0.03, 0.04, 0.0])  # 0.05 m from a, 0.01 m from b
@@ -74,8 +80,8 @@ def test_values_and_gradients_by_hand():
 def test_inside_and_outside_signs():
     safe_set = SafeSet(
         [
-            BarrierSpec('tumor/a', ConstraintKind.TUMOR, (0.0, 0.0, 0.0), 0.01),
-            BarrierSpec('depth/a', ConstraintKind.DEPTH, (0.0, 0.0, 0.0), 0.02),
+            TumorMarginBarrier('tumor/a', (0.0, 0.0, 0.0), 0.01),
+            DepthShellBarrier('depth/a', (0.0, 0.0, 0.0), 0.02),
         ]
     )
     inside_margin = safe_set.values([0.005, 0.0, 0.0])
@@ -89,9 +95,9 @@ def test_inside_and_outside_signs():
 def test_gradient_is_zero_at_the_centre():
     safe_set = SafeSet(
         [
-            BarrierSpec('tumor/a', ConstraintKind.TUMOR, (0.01, 0.02, 0.03), 0.01),
-            BarrierSpec('depth/a', ConstraintKind.DEPTH, (0.01, 0.02, 0.03), 0.02),
-            BarrierSpec('tumor/b', ConstraintKind.TUMOR, (0.0, 0.0, 0.0), 0.001),
+            TumorMarginBarrier('tumor/a', (0.01, 0.02, 0.03), 0.01),
+            DepthShellBarrier('depth/a', (0.01, 0.02, 0.03), 0.02),
+            TumorMarginBarrier('tumor/b', (0.0, 0.0, 0.0), 0.001),
         ]
     )
     values, gradients = safe_set.evaluate((0.01, 0.02, 0.03))
@@ -108,7 +114,7 @@ def test_gradients_match_finite_differences(seed, count):
     rng = np.random.default_rng(seed)
     safe_set = random_safe_set(rng, count)
     position = rng.uniform(-0.05, 0.05, 3)
-    centers = np.array([spec.center for spec in safe_set.specs])
+    centers = np.array([barrier.shape.center for barrier in safe_set.barriers])
     # Keep well away from the centres, where the gradient is not differentiable.
     if np.min(np.linalg.norm(position - centers, axis=1)) < 1e-3:
         return
@@ -129,8 +135,8 @@ def test_gradients_match_finite_differences(seed, count):
 def test_value_is_signed_distance_to_the_sphere(center, margin, position):
     safe_set = SafeSet(
         [
-            BarrierSpec('tumor/a', ConstraintKind.TUMOR, center, margin),
-            BarrierSpec('depth/a', ConstraintKind.DEPTH, center, margin),
+            TumorMarginBarrier('tumor/a', center, margin),
+            DepthShellBarrier('depth/a', center, margin),
         ]
     )
     distance = math.dist(position, center)
@@ -153,6 +159,51 @@ def test_vectorised_values_equal_per_sample_values(seed, count, samples):
         assert np.array_equal(safe_set.values(positions[index]), values)
 
 
+def old_evaluate(barriers, position):
+    """Evaluate with the sphere arithmetic SafeSet had before the barrier protocol."""
+    x, y, z = (float(c) for c in position)
+    values, components = [], []
+    for barrier in barriers:
+        (cx, cy, cz), radius = barrier.shape.center, barrier.shape.radius
+        sign = 1.0 if barrier.kind is BarrierKind.KEEP_OUT else -1.0
+        dx, dy, dz = x - cx, y - cy, z - cz
+        distance = math.sqrt(dx * dx + dy * dy + dz * dz)
+        values.append(sign * (distance - radius))
+        if distance != 0.0:
+            components += (dx / distance * sign, dy / distance * sign, dz / distance * sign)
+        else:
+            components += (0.0, 0.0, 0.0)
+    return np.array(values), np.array(components).reshape(len(values), 3)
+
+
+@settings(max_examples=EXAMPLES, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), count=st.integers(0, 6))
+def test_evaluate_is_the_old_arithmetic_bitwise(seed, count):
+    rng = np.random.default_rng(seed)
+    safe_set = random_safe_set(rng, count)
+    positions = rng.uniform(-0.05, 0.05, (20, 3))
+    if count:
+        positions[0] = safe_set.barriers[0].shape.center  # exactly at a centre: zero rows, +0.0
+    for position in positions:
+        for given_as in (position, position.tolist(), tuple(position.astype(np.float32))):
+            expected = old_evaluate(safe_set.barriers, np.asarray(given_as, dtype=np.float64))
+            values, gradients = safe_set.evaluate(given_as)
+            assert values.tobytes() == expected[0].tobytes()
+            assert gradients.tobytes() == expected[1].tobytes()
+            assert gradients.shape == (count, 3) and gradients.flags.c_contiguous
+
+
+def test_a_keep_in_sphere_always_enforced_is_not_latched():
+    """The latch comes from the barrier's rule, not from keep in / keep out."""
+    workspace = SphereBarrier('workspace', (0.0, 0.0, 0.0), 0.05, BarrierKind.KEEP_IN,
+                              LatchRule.ALWAYS)
+    safe_set = SafeSet([workspace])
+    outside = safe_set.values([0.1, 0.0, 0.0])
+    assert outside[0] < 0
+    assert ConstraintActivation(safe_set).update(outside).tolist() == [True]
+    assert activation_mask_over_time(safe_set, outside[np.newaxis]).tolist() == [[True]]
+
+
 def test_non_finite_position_propagates_instead_of_raising():
     safe_set = SafeSet.from_scenario(two_tumor_scenario())
     values, gradients = safe_set.evaluate([math.nan, 0.0, 0.0])
@@ -167,18 +218,18 @@ def test_from_scenario_order_and_labels():
     safe_set = SafeSet.from_scenario(two_tumor_scenario(depth))
     assert safe_set.labels == ('tumor/a', 'tumor/b', 'depth/b')
     assert safe_set.size == 3
-    kinds = [spec.kind for spec in safe_set.specs]
-    assert kinds == [ConstraintKind.TUMOR, ConstraintKind.TUMOR, ConstraintKind.DEPTH]
-    assert safe_set.specs[2].center == (0.05, 0.0, 0.0)
-    assert safe_set.specs[2].radius == 0.02
-    assert safe_set.specs[1].radius == 0.005
-    assert list(safe_set.is_depth) == [False, False, True]
+    kinds = [(barrier.kind, barrier.latch) for barrier in safe_set.barriers]
+    assert kinds == [(BarrierKind.KEEP_OUT, LatchRule.ALWAYS)] * 2 + [
+        (BarrierKind.KEEP_IN, LatchRule.FROM_FIRST_INSIDE)]
+    assert safe_set.barriers[2].shape == Sphere((0.05, 0.0, 0.0), 0.02)
+    assert safe_set.barriers[1].shape.radius == 0.005
+    assert list(safe_set.latched) == [False, False, True]
 
 
 def test_from_scenario_without_depth():
     safe_set = SafeSet.from_scenario(two_tumor_scenario())
     assert safe_set.labels == ('tumor/a', 'tumor/b')
-    assert isinstance(safe_set.specs, tuple)
+    assert isinstance(safe_set.barriers, tuple)
 
 
 def test_from_scenario_rejects_unknown_depth_tumor():
@@ -203,34 +254,43 @@ def test_empty_safe_set():
     assert ConstraintActivation(safe_set).update(values).shape == (0,)
 
 
+def margin_safe_set(*arguments):
+    """:return: A function building a safe set of one tumor margin from these arguments."""
+    return lambda: SafeSet([TumorMarginBarrier(*arguments)])
+
+
 @pytest.mark.parametrize(
-    'spec, error',
+    'build, error, match',
     [
-        (BarrierSpec('t', ConstraintKind.TUMOR, (0.0, 0.0, 0.0), 0.0), ValueError),
-        (BarrierSpec('t', ConstraintKind.TUMOR, (0.0, 0.0, 0.0), -0.01), ValueError),
-        (BarrierSpec('t', ConstraintKind.TUMOR, (0.0, 0.0, 0.0), math.nan), ValueError),
-        (BarrierSpec('t', ConstraintKind.TUMOR, (0.0, 0.0, 0.0), math.inf), ValueError),
-        (BarrierSpec('t', ConstraintKind.TUMOR, (0.0, 0.0, 0.0), '0.01'), TypeError),
-        (BarrierSpec('t', ConstraintKind.TUMOR, (0.0, 0.0, 0.0), True), TypeError),
-        (BarrierSpec('t', ConstraintKind.TUMOR, (0.0, math.nan, 0.0), 0.01), ValueError),
-        (BarrierSpec('t', ConstraintKind.TUMOR, (0.0, math.inf, 0.0), 0.01), ValueError),
-        (BarrierSpec('t', ConstraintKind.TUMOR, (0.0, 0.0), 0.01), ValueError),
-        (BarrierSpec('t', ConstraintKind.TUMOR, (0.0, 0.0, 0.0, 0.0), 0.01), ValueError),
-        (BarrierSpec('t', ConstraintKind.TUMOR, None, 0.01), ValueError),
-        (BarrierSpec('', ConstraintKind.TUMOR, (0.0, 0.0, 0.0), 0.01), ValueError),
-        (BarrierSpec('t', 'tumor', (0.0, 0.0, 0.0), 0.01), TypeError),
-        ('tumor/a', TypeError),
+        (margin_safe_set('t', ORIGIN, 0.0), ValueError, "barrier 't': radius"),
+        (margin_safe_set('t', ORIGIN, -0.01), ValueError, "barrier 't': radius"),
+        (margin_safe_set('t', ORIGIN, math.nan), ValueError, "barrier 't': radius"),
+        (margin_safe_set('t', ORIGIN, math.inf), ValueError, "barrier 't': radius"),
+        (margin_safe_set('t', ORIGIN, '0.01'), TypeError, "barrier 't': radius"),
+        (margin_safe_set('t', ORIGIN, True), TypeError, "barrier 't': radius"),
+        (margin_safe_set('t', (0.0, math.nan, 0.0), 0.01), ValueError, "barrier 't': centre"),
+        (margin_safe_set('t', (0.0, math.inf, 0.0), 0.01), ValueError, "barrier 't': centre"),
+        (margin_safe_set('t', (0.0, 0.0), 0.01), ValueError, "barrier 't': centre"),
+        (margin_safe_set('t', (0.0, 0.0, 0.0, 0.0), 0.01), ValueError, "barrier 't': centre"),
+        (margin_safe_set('t', None, 0.01), ValueError, "barrier 't': centre"),
+        (margin_safe_set('', ORIGIN, 0.01), ValueError, 'barrier label'),
+        (lambda: SafeSet([SphereBarrier('t', ORIGIN, 0.01, 'tumor', LatchRule.ALWAYS)]),
+         TypeError, "barrier 't': kind"),
+        (lambda: SafeSet(['tumor/a']), TypeError, 'barrier 0: expected a Barrier'),
     ],
 )
-def test_invalid_specs_are_rejected(spec, error):
-    with pytest.raises(error):
-        SafeSet([spec])
+def test_invalid_barriers_are_rejected(build, error, match):
+    with pytest.raises(error, match=match) as raised:
+        build()
+    assert isinstance(raised.value, EsdError)
 
 
 def test_duplicate_labels_are_rejected():
-    spec = BarrierSpec('tumor/a', ConstraintKind.TUMOR, (0.0, 0.0, 0.0), 0.01)
-    with pytest.raises(ValueError, match='duplicate'):
-        SafeSet([spec, spec])
+    margin = TumorMarginBarrier('tumor/a', ORIGIN, 0.01)
+    with pytest.raises(InvalidBarrierError, match="barrier 1: duplicate label 'tumor/a'"):
+        SafeSet([margin, margin])
+    with pytest.raises(InvalidBarrierError, match='duplicate'):
+        SafeSet([margin, DepthShellBarrier('tumor/a', ORIGIN, 0.02)])
 
 
 def test_wrong_position_shapes_are_rejected():

@@ -417,9 +417,12 @@ def test_unknown_bundled_name_is_rejected():
 
 
 def test_scenario_error_is_a_value_error():
-    """Format ScenarioError as 'source: field: problem' and keep its parts."""
+    """Format ScenarioError as 'source: field: problem', keep its parts, derive from EsdError."""
+    from esd_ros.contract.errors import EsdError
+
     error = ScenarioError('file.yaml', 'speed', 'must be > 0')
     assert isinstance(error, ValueError)
+    assert isinstance(error, EsdError)
     assert str(error) == 'file.yaml: speed: must be > 0'
     assert (error.source, error.field, error.problem) == ('file.yaml', 'speed', 'must be > 0')
 
@@ -839,3 +842,23 @@ def test_random_valid_scenarios_parse_and_round_trip(pair):
     assert [t.name for t in scenario.removed_tumors] == [
         t['name'] for t in data['tumors'] if t['remove']
     ]
+
+
+def test_a_recorded_scenario_keeps_the_schema_but_not_the_run_bounds():
+    """Accept a recorded alpha beyond today's loop bound; still refuse a schema violation."""
+    from esd_ros.core.scenario import parse_recorded_scenario
+
+    fast = text_replaced('alpha: 0.5', 'alpha: 40.0')
+    with pytest.raises(ScenarioError, match=r'^bag: alpha: must be <= '):
+        parse_scenario(fast, source='bag')
+    assert parse_recorded_scenario(fast, source='bag').alpha == 40.0
+    with pytest.raises(ScenarioError, match=r'^bag: alpha: must be > 0 1/s, got -1.0$'):
+        parse_recorded_scenario(text_replaced('alpha: 0.5', 'alpha: -1.0'), source='bag')
+
+
+def test_an_unknown_field_is_named_before_the_field_it_misspells():
+    """Name the typo, not the required field it leaves missing, and count the rest."""
+    with pytest.raises(ScenarioError) as info:
+        parse_scenario(text_replaced('margin: 0.002', 'margn: 0.002'), source='typo.yaml')
+    assert str(info.value) == ('typo.yaml: tumors[1].margn: unknown field (allowed: center, '
+                               'margin, marking, name, remove) (+1 more)')

@@ -9,7 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from esd_ros.analysis.plots import read_series
 from esd_ros.analysis.verify import verify_bag
+from esd_ros.bags.signals import TimeSeries
 from esd_ros.cli import main as esd_main
 from esd_ros.studies.sweep import (
     DOMAIN_ID_COUNT,
@@ -18,8 +20,8 @@ from esd_ros.studies.sweep import (
     child_domain_id,
     first_crossing,
     read_json,
+    row_from_series,
     tracking_rms,
-    velocity_loop_rate,
     write_json,
 )
 
@@ -30,7 +32,7 @@ TOLERANCE_M = 1e-6
 def _row(alpha: float, **fields: object) -> SweepRow:
     defaults = dict(bag=f'bags/alpha-{alpha:g}', safe=True, min_h=3e-4, min_h_label='tumor/t',
                     tolerance=TOLERANCE_M, swept_degrees=(359.3,), median_clearance=(5.6e-4,),
-                    tracking_rms=7.2e-4, lambda_min=205.0, lambda_median=222.0)
+                    tracking_rms=7.2e-4, lambda_low=205.0, lambda_median=222.0)
     defaults.update(fields)
     return SweepRow(alpha=alpha, **defaults)
 
@@ -38,7 +40,7 @@ def _row(alpha: float, **fields: object) -> SweepRow:
 def test_table_lists_runs_in_alpha_order_with_units_and_verdicts() -> None:
     """Sort by alpha, show um/deg/mm/1/s values, and say SAFE, UNSAFE (count) or FAILED."""
     rows = [
-        _row(12.0, safe=False, min_h=-2.2e-6, violations=22, lambda_min=None,
+        _row(12.0, safe=False, min_h=-2.2e-6, violations=22, lambda_low=None,
              lambda_median=None),
         _row(0.4),
         SweepRow(alpha=1.5, bag='bags/alpha-1.5', error='the graph failed: stalled'),
@@ -47,7 +49,7 @@ def test_table_lists_runs_in_alpha_order_with_units_and_verdicts() -> None:
     assert len(lines) == 4
     header = lines[0]
     for column in ('alpha (1/s)', 'min h (um)', 'swept (deg)', 'clearance (mm)',
-                   'tracking (mm)', 'lambda min/med (1/s)', 'alpha/lambda', 'verdict'):
+                   'tracking (mm)', 'lambda p5/med (1/s)', 'alpha/lambda', 'verdict'):
         assert column in header
     assert [line.split()[0] for line in lines[1:]] == ['0.4', '1.5', '12']
     safe = lines[1].split()
@@ -83,53 +85,19 @@ def test_json_round_trip(tmp_path: Path) -> None:
     assert read_json(path) == ('scenario1', sorted(rows, key=lambda r: r.alpha))
 
 
-def _first_order_loop(rates: tuple[float, float, float], ticks: int = 600) -> tuple:
-    """Simulate the twists of a loop e' = -diag(rates) e tracking a stepping target."""
-    contraction = np.exp(-np.asarray(rates) * PERIOD_S)
-    rng = np.random.default_rng(7)
-    safe = np.zeros((ticks, 3))
-    current = np.zeros((ticks, 3))
-    target = np.zeros(3)
-    forcing = np.array([1e-5, -2e-5, 5e-6])  # a constant drift, like the Jacobian terms
-    for tick in range(ticks):
-        if tick % 100 == 0:
-            target = rng.uniform(-2e-3, 2e-3, size=3)   # m/s, a corner of the path
-        safe[tick] = target
-        if tick + 1 < ticks:
-            current[tick + 1] = target + contraction * (current[tick] - target) + forcing
-    times = np.arange(ticks) * PERIOD_S
-    return times, safe, current
-
-
-def test_loop_rate_recovers_the_slowest_and_median_rate() -> None:
-    """A known diagonal loop: the slowest measured rate is its slowest mode."""
-    times, safe, current = _first_order_loop((150.0, 220.0, 300.0))
-    rate = velocity_loop_rate(times, safe, times, current, PERIOD_S)
-    assert rate is not None
-    assert rate.minimum == pytest.approx(150.0, rel=0.02)
-    assert 150.0 <= rate.median <= 300.0
-    assert rate.samples > 10
-
-
-def test_loop_rate_needs_consecutive_ticks() -> None:
-    """Decimated twists (every 10th tick) give no rate rather than a wrong one."""
-    times, safe, current = _first_order_loop((150.0, 220.0, 300.0))
-    every = slice(None, None, 10)
-    assert velocity_loop_rate(times[every], safe[every], times[every], current[every],
-                              PERIOD_S) is None
-
-
 def test_tracking_rms_matches_stamps() -> None:
     """RMS of the tip-reference distance over the common stamps only."""
     times = np.arange(5) * PERIOD_S
     tip = np.zeros((5, 3))
     reference = np.zeros((5, 3))
     reference[:, 0] = [0.0, 3e-3, 0.0, 4e-3, 0.0]
-    assert tracking_rms(times, tip, times, reference) == pytest.approx(
+    stamps = np.round(times * 1e9).astype(np.int64)
+    assert tracking_rms(TimeSeries(stamps, tip), TimeSeries(stamps, reference)) == pytest.approx(
         math.sqrt((9e-6 + 16e-6) / 5))
-    assert tracking_rms(times, tip, times[1::2], reference[1::2]) == pytest.approx(
-        math.sqrt((9e-6 + 16e-6) / 2))
-    assert tracking_rms(times[:1], tip[:1], times[1:2], reference[1:2]) is None
+    assert tracking_rms(TimeSeries(stamps, tip), TimeSeries(stamps[1::2], reference[1::2])
+                        ) == pytest.approx(math.sqrt((9e-6 + 16e-6) / 2))
+    assert tracking_rms(TimeSeries(stamps[:1], tip[:1]),
+                        TimeSeries(stamps[1:2], reference[1:2])) is None
 
 
 def test_child_domain_ids_are_distinct_and_not_the_parents() -> None:
@@ -155,9 +123,13 @@ def test_sweep_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[str]) ->
         assert run['error'] is None and run['verdict'] == 'SAFE'
         assert run['ticks'] == 1500
         # the start transient of a full-rate bag measures the loop rate
-        assert run['lambda_min'] is not None and run['lambda_min'] > 1.5
+        assert run['lambda_low'] is not None and run['lambda_low'] > 1.5
         report = verify_bag(run['bag'])
         assert report.safe and report.samples == 1501
+        # One estimator: `esd verify` judges the very lambda the sweep tabulates.
+        assert report.tracking is not None
+        assert report.tracking.lambda_low == run['lambda_low']
+        assert report.tracking.lambda_median == run['lambda_median']
     for figure in ('sweep.png', 'sweep-alpha.png', 'sweep-dip.png'):
         assert (out / figure).read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
     assert 'sweep scenario1' in captured.err and '2/2 runs' in captured.err
@@ -195,3 +167,24 @@ def test_sweep_refuses_alphas_beyond_the_bound_before_running(
         assert esd_main(['sweep', 'scenario1', '--alpha', '0.4', '--out', str(out), *extra]) == 2
         assert names in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_a_decimated_bag_has_no_lambda_in_the_row_nor_in_verify() -> None:
+    """The reference bags keep every 10th twist: neither tool makes up a rate over 10 ticks."""
+    bag = Path(__file__).resolve().parents[1] / 'bags' / 'reference' / 'scenario1'
+    row = row_from_series(0.4, read_series(bag))
+    report = verify_bag(bag)
+    assert row.lambda_low is None and row.lambda_median is None
+    assert report.tracking is not None and report.tracking.pairs == 0
+    assert report.tracking.lambda_low is None and report.tracking.precondition_met is None
+    assert any('lambda not estimated' in warning for warning in report.warnings)
+    assert row.min_h == min(c.min_value for c in report.constraints)
+
+
+def test_sweep_json_of_the_former_lambda_key_is_read(tmp_path: Path) -> None:
+    """A sweep.json written with 'lambda_min' still redraws (the value becomes lambda_low)."""
+    path = write_json([_row(0.4)], tmp_path / 'sweep.json', scenario='scenario1')
+    data = json.loads(path.read_text(encoding='utf-8'))
+    data['runs'][0]['lambda_min'] = data['runs'][0].pop('lambda_low')
+    path.write_text(json.dumps(data), encoding='utf-8')
+    assert read_json(path)[1][0].lambda_low == 205.0

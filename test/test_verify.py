@@ -11,20 +11,23 @@ import pytest
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
+from esd_ros.analysis.rates import velocity_loop_rate
 from esd_ros.analysis.verify import (
-    StampedSeries,
     Verdict,
     alpha_in_force,
     cbf_condition,
+    format_report,
+    report_kind,
     swept_degrees,
-    tracking_rate,
     verify_bag,
     verify_trajectory,
 )
+from esd_ros.bags.signals import RunSignals, TimeSeries
 from esd_ros.cli import main as esd_main
 from esd_ros.contract.exit_codes import EXIT_INCOMPLETE, EXIT_SAFE, EXIT_UNSAFE, EXIT_UNVERIFIABLE
+from esd_ros.core.barriers import BarrierKind, LatchRule, SphereBarrier
 from esd_ros.core.planner import CutPlanner, circle_basis, marking_plane_normal
-from esd_ros.core.scenario import load_scenario
+from esd_ros.core.scenario import Scenario, load_scenario
 
 TYPESTORE = get_typestore(Stores.ROS2_KILTED)
 POSE_TYPE = 'geometry_msgs/msg/PoseStamped'
@@ -169,6 +172,82 @@ def test_depth_shell_is_judged_only_after_entry() -> None:
     assert not report.safe
 
 
+def _shell_crossing(scenario_name: str = 'scenario4') -> tuple[Scenario, np.ndarray]:
+    """:return: the scenario and 3 tip samples: outside its depth shell, inside, 0.1 mm out."""
+    scenario = load_scenario(scenario_name)
+    center = np.asarray(scenario.tumor('target').center)
+    radius = scenario.depth.radius
+    outward = np.array([1.0, 0.0, 0.0])
+    return scenario, np.array([
+        center + (radius + 2e-3) * outward,
+        center + (radius - 5e-4) * outward,
+        center + (radius + 1e-4) * outward,
+    ])
+
+
+def test_report_kind_and_latch_come_from_the_barriers() -> None:
+    """'tumor'/'depth' (the JSON contract) from keep out/in; the text names the latched entry."""
+    scenario, positions = _shell_crossing()
+    report = verify_trajectory(scenario, np.arange(3) * PERIOD_NS, positions)
+    assert [(c.label, c.kind, c.latch) for c in report.constraints] == [
+        ('tumor/target', 'tumor', LatchRule.ALWAYS),
+        ('tumor/preserved', 'tumor', LatchRule.ALWAYS),
+        ('depth/target', 'depth', LatchRule.FROM_FIRST_INSIDE),
+    ]
+    entries = [line for line in format_report(report).splitlines() if 'enforced from' in line]
+    assert entries == ['depth/target: enforced from t = 0.001 s (first sample inside the shell)']
+    # The latch is not a JSON key (the keys are a contract): the kind tells it.
+    assert all('latch' not in c for c in report.to_dict()['constraints'])
+    json.dumps(report.to_dict())
+    # Any barrier is named by what it keeps the tip on, whatever its class or latch.
+    for kind, name in ((BarrierKind.KEEP_OUT, 'tumor'), (BarrierKind.KEEP_IN, 'depth')):
+        for latch in LatchRule:
+            assert report_kind(SphereBarrier('any', (0.0, 0.0, 0.0), 1.0, kind, latch)) == name
+
+
+def test_commanded_condition_uses_each_barriers_gradient() -> None:
+    """
+    Judge grad h . xs' >= -alpha h with the barrier's own gradient (inward for the shell).
+
+    Inside the depth shell, 0.5 mm from its boundary, grad h points to the centre: a safe
+    velocity towards the centre satisfies the condition whatever its speed, the same speed
+    outwards breaks it (alpha h is 0.75 mm/s at alpha 1.5 1/s, the speed 10 mm/s).
+    """
+    scenario, positions = _shell_crossing()
+    stamps = np.arange(3) * PERIOD_NS
+    outward = np.array([1.0, 0.0, 0.0])
+    speed = 10e-3
+    counts = {}
+    for direction, sign in (('inward', -1.0), ('outward', 1.0)):
+        safe = TimeSeries.of(stamps[1:2], (sign * speed * outward)[np.newaxis, :])
+        report = verify_trajectory(scenario, stamps, positions,
+                                   signals=RunSignals(safe_velocity=safe))
+        depth = report.constraints[2].command_condition
+        assert depth is not None and depth.samples == 1
+        h = float(scenario.depth.radius - np.linalg.norm(positions[1] - np.asarray(
+            scenario.tumor('target').center)))
+        assert depth.worst_residual == pytest.approx(-sign * speed + scenario.alpha * h,
+                                                     rel=1e-12)
+        counts[direction] = depth.violations
+    assert counts == {'inward': 0, 'outward': 1}
+
+
+def test_cut_clearance_is_h_of_the_tumors_margin() -> None:
+    """The clearance of a cut is the margin barrier's h on the loop's samples."""
+    scenario = load_scenario('scenario1')
+    target = scenario.tumor('target')
+    planner = CutPlanner(scenario)
+    window = next(w for w in planner.loop_windows if w.tumor == target.name)
+    times = np.linspace(window.start_time, window.end_time, 400)
+    positions = circle_around_target(target.margin + 1e-3, samples=400)
+    report = verify_trajectory(scenario, np.round(times * 1e9).astype(np.int64), positions)
+    cut = next(c for c in report.cuts if c.tumor == target.name)
+    distance = np.linalg.norm(positions - np.asarray(target.center), axis=1)
+    assert cut.median_clearance == pytest.approx(float(np.median(distance - target.margin)),
+                                                 abs=1e-15)
+    assert cut.max_clearance == pytest.approx(1e-3, abs=1e-12)
+
+
 def test_swept_degrees_of_partial_and_full_turns() -> None:
     """Measure a quarter turn as 90 degrees and more than a full turn as 360."""
     assert swept_degrees(np.linspace(0.0, math.pi / 2, 100)) == pytest.approx(90.0)
@@ -306,7 +385,8 @@ def test_slow_velocity_loop_fails_the_precondition() -> None:
     measured = np.zeros_like(safe)
     for k in range(2999):
         measured[k + 1] = safe[k] + math.exp(-0.2 * dt) * (measured[k] - safe[k])
-    report = tracking_rate(StampedSeries(stamps, measured), StampedSeries(stamps, safe), 0.4)
+    report = velocity_loop_rate(TimeSeries(stamps, measured), TimeSeries(stamps, safe), 0.4,
+                                PERIOD_NS)
     assert report.lambda_fit == pytest.approx(0.2, rel=1e-6)
     assert report.precondition_met is False
 

@@ -35,9 +35,8 @@ from esd_ros.contract.topics import (
 from esd_ros.core.robot import JOINT_NAMES
 from esd_ros.ros.executors import ExecutorKind, make_executor
 from esd_ros.ros.messages import fill_pose, fill_twist, stamp_to_ns
-from esd_ros.ros.nodes.common import FilterNodeStatus
 from esd_ros.ros.nodes.endoscope_plant import EndoscopePlantNode
-from esd_ros.ros.nodes.safety_filter import SafetyFilterNode
+from esd_ros.ros.nodes.safety_filter import FilterNodeStatus, SafetyFilterNode
 from esd_ros.ros.nodes.velocity_controller import VelocityControllerNode
 from esd_ros.ros.qos import topic_qos
 

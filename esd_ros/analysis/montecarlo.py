@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from esd_ros.analysis.verify import verify_trajectory
+from esd_ros.contract.units import MM_PER_M
 from esd_ros.core.disturbance import DisturbanceSpec, disturbance_bound
 from esd_ros.core.scenario import Scenario
 from esd_ros.core.scenario_gen import random_scenario
@@ -97,7 +98,7 @@ def _min_gap_mm(scenario: Scenario) -> float | None:
         math.dist(a.center, b.center) - a.margin - b.margin
         for i, a in enumerate(scenario.tumors) for b in scenario.tumors[i + 1:]
     ]
-    return min(gaps) * 1e3 if gaps else None
+    return min(gaps) * MM_PER_M if gaps else None
 
 
 def run_parallel(

@@ -17,32 +17,40 @@ no display, no global state), so plotting works headless and in worker processes
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 import math
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from esd_ros.analysis.verify import VerificationReport, verify_trajectory
-from esd_ros.bags.reader import BagReader, BagReadError
-from esd_ros.contract.topics import (
-    DESIRED_TWIST,
-    EE_POSE,
-    EE_TWIST,
-    REFERENCE,
-    SAFE_TWIST,
-    SCENARIO,
+from esd_ros.bags.reader import BagReadError
+from esd_ros.bags.signals import RunSignals, TimeSeries, load_signals
+from esd_ros.contract.errors import EsdError
+from esd_ros.contract.topics import EE_POSE, SCENARIO
+from esd_ros.contract.units import MM_PER_M, MS_PER_S, UM_PER_M
+from esd_ros.core.barriers import (
+    DEPTH_LABEL_PREFIX,
+    Barrier,
+    BarrierKind,
+    BarrierTypeError,
+    Shape,
+    Sphere,
+    barriers_from_scenario,
+    tumor_label,
 )
 from esd_ros.core.planner import CutPlanner
 from esd_ros.core.safe_set import SafeSet, activation_mask_over_time
 from esd_ros.core.scenario import Scenario, ScenarioError, parse_recorded_scenario
 from esd_ros.core.sim import effective_alpha
 
-MM_PER_M = 1e3
-UM_PER_M = 1e6
-MS_PER_S = 1e3
-NS_PER_S = 1e9
+if TYPE_CHECKING:  # matplotlib is imported where a figure is drawn, never at module import
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
+    from mpl_toolkits.mplot3d import Axes3D
+
 # The dip figure shows this long either side of each run's minimum of h (s).
 DIP_HALF_WINDOW_S = 0.03
 DIP_ZOOM = 1.6  # axis range of the dip figure, relative to the largest value shown
@@ -66,6 +74,11 @@ DEPTH_FILL_COLOR = '#c9ecc3'
 SINGLE_RUN_COLOR = 'black'
 OVERLAY_COLORMAP = 'viridis'
 OVERLAY_COLORMAP_SPAN = 0.9  # of the colormap: its bright yellow end is unreadable on white
+MARGIN_LEGEND = 'margin, h = 0 (safe-set boundary)'
+DEPTH_SHELL_NAME = 'depth shell'
+# The paper's symbols for a boundary's size: r for a tumor's margin, R for the depth shell.
+SIZE_SYMBOLS = {BarrierKind.KEEP_OUT: 'r', BarrierKind.KEEP_IN: 'R'}
+CAPTION_OFFSET_PT = (0, -30)  # a tumor's name, below its centre
 VELOCITY_STYLES = {   # signal -> (label, colour, line style, width): safe wide under current
     'desired': ('$V_d$ desired', 'tab:gray', '--', 1.1),
     'safe': ('$V_{safe}$ safe', 'tab:blue', '-', 2.6),
@@ -73,42 +86,17 @@ VELOCITY_STYLES = {   # signal -> (label, colour, line style, width): safe wide 
 }
 
 
-class PlotError(ValueError):
+class PlotError(EsdError, ValueError):
     """Bags that cannot be plotted together (or at all); the message names the bag."""
 
 
 @dataclass(frozen=True)
-class TimeSeries:
-    """A 3-vector signal: times (s since the run's first /ee_pose) and values (N, 3), SI."""
-
-    times: np.ndarray
-    values: np.ndarray
-
-    @classmethod
-    def from_lists(cls, stamps_ns: list[int], values: list[tuple[float, float, float]],
-                   t0_ns: int) -> TimeSeries:
-        """
-        Build a series from header stamps.
-
-        :param stamps_ns: header stamps (ns).
-        :param values: one 3-vector per stamp.
-        :param t0_ns: the run's time zero (ns).
-        :return: the series, sorted by time.
-        """
-        times = (np.asarray(stamps_ns, dtype=np.int64) - t0_ns) / NS_PER_S
-        array = np.asarray(values, dtype=float).reshape(-1, 3)
-        order = np.argsort(times, kind='stable')
-        return cls(times=times[order], values=array[order])
-
-
-@dataclass(frozen=True)
 class RunSeries:
-    """What the figures need from one bag."""
+    """What the figures need from one bag: its signals, sorted by stamp, and h on its tip."""
 
     path: Path
     scenario: Scenario
     alpha: float                    # 1/s, the effective CBF gain of the run
-    pose_stamps_ns: np.ndarray      # (N,) /ee_pose header stamps
     tip: TimeSeries                 # /ee_pose positions (m)
     reference: TimeSeries           # /reference (m)
     desired: TimeSeries             # /desired_twist linear (m/s)
@@ -118,20 +106,40 @@ class RunSeries:
     barrier: np.ndarray             # (N, m) h on the recorded tip (m)
     enforced: np.ndarray            # (N, m) where each constraint is enforced
     report: VerificationReport      # the verdict on the same samples
+    signals: RunSignals             # everything read from the bag
 
     @property
     def name(self) -> str:
         """:return: the bag directory's name."""
         return self.path.name
 
+    @property
+    def pose_stamps_ns(self) -> np.ndarray:
+        """:return: (N,) the /ee_pose header stamps, sorted."""
+        return self.tip.stamps_ns
 
-def _stamp_ns(header: object) -> int:
-    stamp = header.stamp
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+    @property
+    def t0_ns(self) -> int:
+        """:return: the run's time zero, its first /ee_pose stamp (ns)."""
+        return int(self.tip.stamps_ns[0])
+
+    def seconds(self, series: TimeSeries) -> np.ndarray:
+        """
+        Express a series' stamps as the figures' time axis.
+
+        :param series: one of the run's series.
+        :return: (N,) seconds since the run's first /ee_pose.
+        """
+        return series.seconds(self.t0_ns)
+
+    @property
+    def tip_times(self) -> np.ndarray:
+        """:return: (N,) the tip samples' times (s since the first)."""
+        return self.seconds(self.tip)
 
 
-def _vector(msg_vector: object) -> tuple[float, float, float]:
-    return (float(msg_vector.x), float(msg_vector.y), float(msg_vector.z))
+def _or_empty(series: TimeSeries | None) -> TimeSeries:
+    return series if series is not None else TimeSeries.empty()
 
 
 def read_series(path: Path | str) -> RunSeries:
@@ -148,47 +156,22 @@ def read_series(path: Path | str) -> RunSeries:
         /ee_pose, or positions that cannot be drawn.
     """
     bag = Path(path)
-    reader = BagReader(bag)
-    scenario_text: str | None = None
-    stamps: dict[str, list[int]] = {topic: [] for topic in (
-        EE_POSE, REFERENCE, DESIRED_TWIST, SAFE_TWIST, EE_TWIST)}
-    values: dict[str, list[tuple[float, float, float]]] = {topic: [] for topic in stamps}
-    try:
-        for raw in reader.messages({SCENARIO, *stamps}):
-            topic = raw.topic
-            message = reader.deserialize(raw.data, reader.topics[topic].type_name, topic=topic)
-            if topic == SCENARIO:
-                if scenario_text is None:
-                    scenario_text = message.data
-                continue
-            stamps[topic].append(_stamp_ns(message.header))
-            if topic == EE_POSE:
-                values[topic].append(_vector(message.pose.position))
-            elif topic == REFERENCE:
-                values[topic].append(_vector(message.point))
-            else:
-                values[topic].append(_vector(message.twist.linear))
-    except (AttributeError, KeyError, TypeError, ValueError) as err:
-        raise BagReadError(f'{bag}: unexpected message content: {err}') from err
-    if reader.truncated:
-        raise BagReadError(f'{bag}: truncated ({reader.truncation}): a figure would show part '
+    signals = load_signals(bag)
+    if signals.truncated:
+        raise BagReadError(f'{bag}: truncated ({signals.truncation}): a figure would show part '
                            'of the run (esd verify judges what was read)')
-    if scenario_text is None:
+    if signals.scenario_text is None:
         raise BagReadError(f'{bag}: no {SCENARIO} message: the bag does not say what ran')
-    if not stamps[EE_POSE]:
+    if signals.tip is None or not len(signals.tip):
         raise BagReadError(f'{bag}: no {EE_POSE} message: no tip path to plot')
     try:
-        scenario = parse_recorded_scenario(scenario_text, source=f'{bag}:{SCENARIO}')
+        scenario = parse_recorded_scenario(signals.scenario_text, source=f'{bag}:{SCENARIO}')
     except ScenarioError as err:
         raise BagReadError(str(err)) from err
-    t0_ns = min(stamps[EE_POSE])
-    series = {topic: TimeSeries.from_lists(stamps[topic], values[topic], t0_ns)
-              for topic in stamps}
-    tip = series[EE_POSE]
-    pose_stamps = np.sort(np.asarray(stamps[EE_POSE], dtype=np.int64))
-    report = verify_trajectory(scenario, pose_stamps, tip.values, source=str(bag))
+    tip = signals.tip.sorted()
+    report = verify_trajectory(scenario, tip.stamps_ns, tip.values, source=str(bag))
     check = report.sample_check
-    if check.non_finite or check.implausible:
+    if check is not None and (check.non_finite or check.implausible):
         # problems lists non-finite, then implausible positions: the first names the worst.
         raise BagReadError(f'{bag}: {check.problems[0]}: no tip path to draw (esd verify says '
                            'UNVERIFIABLE)')
@@ -198,16 +181,16 @@ def read_series(path: Path | str) -> RunSeries:
         path=bag,
         scenario=scenario,
         alpha=effective_alpha(scenario, None),
-        pose_stamps_ns=pose_stamps,
         tip=tip,
-        reference=series[REFERENCE],
-        desired=series[DESIRED_TWIST],
-        safe=series[SAFE_TWIST],
-        current=series[EE_TWIST],
+        reference=_or_empty(signals.reference),
+        desired=_or_empty(signals.desired_velocity),
+        safe=_or_empty(signals.safe_velocity),
+        current=_or_empty(signals.measured_velocity),
         labels=safe_set.labels,
         barrier=barrier,
         enforced=activation_mask_over_time(safe_set, barrier),
         report=report,
+        signals=signals,
     )
 
 
@@ -270,15 +253,152 @@ def _sphere_mesh(center: Sequence[float], radius: float) -> tuple[np.ndarray, ..
     return x * MM_PER_M, y * MM_PER_M, z * MM_PER_M
 
 
+@dataclass(frozen=True)
+class BarrierLook:
+    """
+    How one barrier is drawn in the path views, whatever its shape.
+
+    A barrier the tip stays out of is an outline (dashed, its centre marked); one it stays
+    inside is a filled region, between its boundary and ``hole`` when it surrounds another
+    barrier (the depth shell around its tumor's margin).
+    """
+
+    kind: BarrierKind
+    legend: str | None = None      # the legend entry, if any
+    caption: str | None = None     # annotated below the shape (a tumor's name and role)
+    hole: Shape | None = None      # the inner boundary of a filled region
+
+    @property
+    def outline(self) -> bool:
+        """:return: True for an outline (keep out), False for a filled region (keep in)."""
+        return self.kind is BarrierKind.KEEP_OUT
+
+
+def _sphere_extent(shape: Shape) -> tuple[np.ndarray, np.ndarray]:
+    """:return: (low, high) corners (m) of the sphere's bounding box."""
+    center = np.asarray(shape.center)
+    return center - shape.radius, center + shape.radius
+
+
+def _sphere_size(shape: Shape) -> str:
+    """:return: the sphere's radius as text, e.g. ``'2.5 mm'``."""
+    return f'{shape.radius * MM_PER_M:g} mm'
+
+
+def _draw_sphere_top(ax: Axes, shape: Shape, look: BarrierLook) -> None:
+    """Draw a sphere seen from above: its outline circle, or a filled disc or ring."""
+    from matplotlib.patches import Circle, Wedge
+
+    center = np.asarray(shape.center[:2]) * MM_PER_M
+    if look.outline:
+        ax.add_patch(Circle(
+            tuple(center), shape.radius * MM_PER_M, fill=False, edgecolor=MARGIN_COLOR,
+            linestyle='--', linewidth=1.6, label=look.legend,
+        ))
+        ax.plot(*center, marker='+', color=MARGIN_COLOR, markersize=10)
+    else:
+        # A ring when it surrounds a concentric sphere (a full disc, width None, otherwise).
+        inner = look.hole
+        width = ((shape.radius - inner.radius) * MM_PER_M
+                 if isinstance(inner, Sphere) and inner.center == shape.center else None)
+        ax.add_patch(Wedge(
+            tuple(center), shape.radius * MM_PER_M, 0.0, 360.0, width=width,
+            facecolor=DEPTH_FILL_COLOR, edgecolor=MARGIN_COLOR, linewidth=0.8,
+            label=look.legend,
+        ))
+    if look.caption is not None:
+        ax.annotate(look.caption, (float(center[0]), float(center[1])),
+                    textcoords='offset points', xytext=CAPTION_OFFSET_PT, ha='center',
+                    fontsize=8, color='darkgreen')
+
+
+def _draw_sphere_3d(ax: Axes3D, shape: Shape, look: BarrierLook) -> None:
+    """Draw a sphere as a wireframe: faint for a margin, pale green for the shell."""
+    mesh = _sphere_mesh(shape.center, shape.radius)
+    if look.outline:
+        ax.plot_wireframe(*mesh, color=MARGIN_COLOR, linewidth=0.4, alpha=0.45)
+    else:
+        ax.plot_wireframe(*mesh, color=DEPTH_FILL_COLOR, linewidth=0.5, alpha=0.9)
+
+
+@dataclass(frozen=True)
+class ShapeDrawing:
+    """How one shape type is drawn in the path views."""
+
+    top: Callable[[Axes, Shape, BarrierLook], None]       # the top view (x, y)
+    three_d: Callable[[Axes3D, Shape, BarrierLook], None]  # the 3-D view
+    extent: Callable[[Shape], tuple[np.ndarray, np.ndarray]]  # bounding box (m)
+    size: Callable[[Shape], str]                          # its size as text, for labels
+
+
+# How each barrier shape is drawn: a new shape adds its drawing here (keyed by its type), as in
+# esd_ros.ros.visualization.SHAPE_MARKERS.
+SHAPE_DRAWINGS: dict[type, ShapeDrawing] = {
+    Sphere: ShapeDrawing(_draw_sphere_top, _draw_sphere_3d, _sphere_extent, _sphere_size),
+}
+
+
+def shape_drawing(barrier: Barrier) -> ShapeDrawing:
+    """
+    Find how a barrier's shape is drawn.
+
+    :param barrier: the barrier.
+    :return: its entry in :data:`SHAPE_DRAWINGS`.
+    :raises BarrierTypeError: if no drawing is registered for its shape (a ``TypeError``).
+    """
+    drawing = SHAPE_DRAWINGS.get(type(barrier.shape))
+    if drawing is None:
+        raise BarrierTypeError(
+            f'barrier {barrier.label!r}: no drawing for shape {type(barrier.shape).__name__} '
+            f'(known: {", ".join(sorted(cls.__name__ for cls in SHAPE_DRAWINGS))})'
+        )
+    return drawing
+
+
+def _enclosed_label(label: str) -> str | None:
+    """:return: the label of the tumor margin a depth shell surrounds, None for other labels."""
+    if label.startswith(DEPTH_LABEL_PREFIX):
+        return tumor_label(label.removeprefix(DEPTH_LABEL_PREFIX))
+    return None
+
+
+def barrier_looks(scenario: Scenario) -> list[tuple[Barrier, BarrierLook]]:
+    """
+    Decide how each barrier of a scenario is drawn.
+
+    :param scenario: the scenario.
+    :return: ``(barrier, look)`` in safe-set order: the first margin carries the legend entry,
+        each tumor's margin its name and role, a shell its size and its tumor's margin as hole.
+    :raises BarrierTypeError: if a barrier's shape has no drawing.
+    """
+    barriers = barriers_from_scenario(scenario)
+    by_label = {barrier.label: barrier for barrier in barriers}
+    roles = {tumor_label(tumor.name): f'{tumor.name} ({"remove" if tumor.remove else "preserve"})'
+             for tumor in scenario.tumors}
+    looks = []
+    legend_given = False
+    for barrier in barriers:
+        size = f'{SIZE_SYMBOLS[barrier.kind]} = {shape_drawing(barrier).size(barrier.shape)}'
+        if barrier.kind is BarrierKind.KEEP_OUT:
+            role = roles.get(barrier.label)
+            look = BarrierLook(barrier.kind, legend=None if legend_given else MARGIN_LEGEND,
+                               caption=None if role is None else f'{role}\n{size}')
+            legend_given = True
+        else:
+            enclosed = by_label.get(_enclosed_label(barrier.label) or '')
+            name = DEPTH_SHELL_NAME if enclosed is not None else barrier.label
+            look = BarrierLook(barrier.kind, legend=f'{name} {size}',
+                               hole=None if enclosed is None else enclosed.shape)
+        looks.append((barrier, look))
+    return looks
+
+
 def _scene_limits(runs: Sequence[RunSeries]) -> tuple[np.ndarray, np.ndarray]:
     """:return: (low, high) corners (mm) of a cube holding the scene and every tip path."""
     scenario = runs[0].scenario
     points = [np.asarray(scenario.start)]
-    for tumor in scenario.tumors:
-        radius = tumor.margin
-        if scenario.depth is not None and scenario.depth.tumor == tumor.name:
-            radius = max(radius, scenario.depth.radius)
-        points += [np.asarray(tumor.center) - radius, np.asarray(tumor.center) + radius]
+    for barrier in barriers_from_scenario(scenario):
+        points += list(shape_drawing(barrier).extent(barrier.shape))
     points += [run.tip.values.min(axis=0) for run in runs]
     points += [run.tip.values.max(axis=0) for run in runs]
     stacked = np.vstack(points) * MM_PER_M
@@ -288,32 +408,13 @@ def _scene_limits(runs: Sequence[RunSeries]) -> tuple[np.ndarray, np.ndarray]:
     return center - half, center + half
 
 
-def _draw_top_view(ax: object, runs: Sequence[RunSeries], colors: list) -> None:
-    from matplotlib.patches import Circle, Wedge
-
+def _draw_top_view(ax: Axes, runs: Sequence[RunSeries], colors: list) -> None:
     scenario = runs[0].scenario
     planner = CutPlanner(scenario)
-    if scenario.depth is not None:
-        shell = scenario.tumor(scenario.depth.tumor)
-        center = np.asarray(shell.center[:2]) * MM_PER_M
-        ax.add_patch(Wedge(
-            tuple(center), scenario.depth.radius * MM_PER_M, 0.0, 360.0,
-            width=(scenario.depth.radius - shell.margin) * MM_PER_M,
-            facecolor=DEPTH_FILL_COLOR, edgecolor=MARGIN_COLOR, linewidth=0.8,
-            label=f'depth shell R = {scenario.depth.radius * MM_PER_M:g} mm',
-        ))
-    for index, tumor in enumerate(scenario.tumors):
-        center = np.asarray(tumor.center[:2]) * MM_PER_M
-        ax.add_patch(Circle(
-            tuple(center), tumor.margin * MM_PER_M, fill=False, edgecolor=MARGIN_COLOR,
-            linestyle='--', linewidth=1.6,
-            label='margin, h = 0 (safe-set boundary)' if index == 0 else None,
-        ))
-        ax.plot(*center, marker='+', color=MARGIN_COLOR, markersize=10)
-        role = 'remove' if tumor.remove else 'preserve'
-        ax.annotate(f'{tumor.name} ({role})\nr = {tumor.margin * MM_PER_M:g} mm', center,
-                    textcoords='offset points', xytext=(0, -30), ha='center', fontsize=8,
-                    color='darkgreen')
+    # Filled regions first (a stable sort keeps safe-set order otherwise): outlines on top.
+    looks = sorted(barrier_looks(scenario), key=lambda item: item[1].outline)
+    for barrier, look in looks:
+        shape_drawing(barrier).top(ax, barrier.shape, look)
     waypoints = planner.path.waypoints * MM_PER_M
     ax.plot(waypoints[:, 0], waypoints[:, 1], color=REFERENCE_COLOR, linestyle='--',
             linewidth=1.0, label='$P_{ref}$ reference')
@@ -338,29 +439,28 @@ def _draw_top_view(ax: object, runs: Sequence[RunSeries], colors: list) -> None:
               frameon=False)
 
 
-def _draw_marking_points(ax: object, planner: CutPlanner, *, three_d: bool) -> None:
+def _draw_marking_points(ax: Axes | Axes3D, planner: CutPlanner, *, three_d: bool) -> None:
+    from mpl_toolkits.mplot3d import Axes3D
+
     for unsafe, color, label in ((False, SAFE_POINT_COLOR, 'safe marking point'),
                                  (True, UNSAFE_POINT_COLOR, 'unsafe marking point')):
         points = np.array([p.position for p in planner.marking_points if p.unsafe == unsafe])
         if points.size == 0:
             continue
         points = points * MM_PER_M
-        coords = (points[:, 0], points[:, 1], points[:, 2]) if three_d else (
-            points[:, 0], points[:, 1])
-        ax.scatter(*coords, s=36, color=color, edgecolors='black', linewidths=0.5, zorder=5,
-                   label=label)
+        if three_d and isinstance(ax, Axes3D):
+            ax.scatter(points[:, 0], points[:, 1], points[:, 2], s=36, color=color,
+                       edgecolors='black', linewidths=0.5, zorder=5, label=label)
+        else:
+            ax.scatter(points[:, 0], points[:, 1], s=36, color=color, edgecolors='black',
+                       linewidths=0.5, zorder=5, label=label)
 
 
-def _draw_3d_view(ax: object, runs: Sequence[RunSeries], colors: list) -> None:
+def _draw_3d_view(ax: Axes3D, runs: Sequence[RunSeries], colors: list) -> None:
     scenario = runs[0].scenario
     planner = CutPlanner(scenario)
-    for tumor in scenario.tumors:
-        ax.plot_wireframe(*_sphere_mesh(tumor.center, tumor.margin), color=MARGIN_COLOR,
-                          linewidth=0.4, alpha=0.45)
-    if scenario.depth is not None:
-        shell = scenario.tumor(scenario.depth.tumor)
-        ax.plot_wireframe(*_sphere_mesh(shell.center, scenario.depth.radius),
-                          color=DEPTH_FILL_COLOR, linewidth=0.5, alpha=0.9)
+    for barrier, look in barrier_looks(scenario):
+        shape_drawing(barrier).three_d(ax, barrier.shape, look)
     waypoints = planner.path.waypoints * MM_PER_M
     ax.plot(waypoints[:, 0], waypoints[:, 1], waypoints[:, 2], color=REFERENCE_COLOR,
             linestyle='--', linewidth=1.0)
@@ -380,10 +480,10 @@ def _draw_3d_view(ax: object, runs: Sequence[RunSeries], colors: list) -> None:
     ax.set_title('(a) tip path, 3-D')
 
 
-def _draw_barrier(ax: object, runs: Sequence[RunSeries], colors: list, column: int) -> None:
+def _draw_barrier(ax: Axes, runs: Sequence[RunSeries], colors: list, column: int) -> None:
     label = runs[0].labels[column]
     for run, color in zip(runs, colors, strict=True):
-        times = run.tip.times
+        times = run.tip_times
         values = run.barrier[:, column] * MM_PER_M
         enforced = run.enforced[:, column]
         if not enforced.all():
@@ -398,7 +498,7 @@ def _draw_barrier(ax: object, runs: Sequence[RunSeries], colors: list, column: i
             text = f'min {constraint.min_value * MM_PER_M:.3f} mm at {constraint.min_time:.2f} s'
         prefix = f'alpha = {run.alpha:g}: ' if len(runs) > 1 else ''
         ax.plot(times, shown, color=color, linewidth=1.3, label=prefix + text)
-        if constraint.min_value is not None:
+        if constraint.min_value is not None and constraint.min_time is not None:
             ax.plot(constraint.min_time, constraint.min_value * MM_PER_M, marker='v',
                     color=color, markersize=6)
     ax.axhline(0.0, color='tab:red', linewidth=1.0, label='h = 0')
@@ -409,12 +509,12 @@ def _draw_barrier(ax: object, runs: Sequence[RunSeries], colors: list, column: i
     ax.legend(loc='best', fontsize=7, framealpha=0.85)
 
 
-def _draw_velocity(ax: object, run: RunSeries, axis: int) -> None:
+def _draw_velocity(ax: Axes, run: RunSeries, axis: int) -> None:
     for key, series in (('desired', run.desired), ('safe', run.safe),
                         ('current', run.current)):
         label, color, style, width = VELOCITY_STYLES[key]
-        if series.times.size:
-            ax.plot(series.times, series.values[:, axis] * MM_PER_M, color=color,
+        if len(series):
+            ax.plot(run.seconds(series), series.values[:, axis] * MM_PER_M, color=color,
                     linestyle=style, linewidth=width, label=label)
     ax.set_ylabel(f'$v_{AXIS_NAMES[axis]}$ (mm/s)')
     ax.grid(True, alpha=0.3)
@@ -450,10 +550,10 @@ def figure_title(runs: Sequence[RunSeries]) -> str:
     alphas = ', '.join(f'{run.alpha:g}' for run in sorted(runs, key=lambda r: r.alpha))
     unsafe = sum(not run.report.safe for run in runs)
     return (f'{scenario.name}: {len(runs)} runs, alpha = {alphas} 1/s; '
-            f'{unsafe} unsafe (h < -{runs[0].report.tolerance * 1e6:g} um)')
+            f'{unsafe} unsafe (h < -{runs[0].report.tolerance * UM_PER_M:g} um)')
 
 
-def build_figure(runs: Sequence[RunSeries]) -> object:
+def build_figure(runs: Sequence[RunSeries]) -> Figure:
     """
     Draw the paper's figure for one run, or several runs of one scenario overlaid.
 
@@ -477,7 +577,7 @@ def build_figure(runs: Sequence[RunSeries]) -> object:
 
     constraint_count = len(runs[0].labels)
     middle = columns[1].subgridspec(constraint_count, 1)
-    barrier_axes = []
+    barrier_axes: list[Axes] = []
     for column in range(constraint_count):
         ax = figure.add_subplot(middle[column],
                                 sharex=barrier_axes[0] if barrier_axes else None)
@@ -486,7 +586,7 @@ def build_figure(runs: Sequence[RunSeries]) -> object:
     barrier_axes[-1].set_xlabel('time (s)')
 
     right = columns[2].subgridspec(len(AXIS_NAMES), 1)
-    velocity_axes = []
+    velocity_axes: list[Axes] = []
     for axis in range(len(AXIS_NAMES)):
         ax = figure.add_subplot(right[axis],
                                 sharex=velocity_axes[0] if velocity_axes else None)
@@ -505,7 +605,7 @@ def _lowest(run: RunSeries) -> tuple[int, int]:
 
 
 def build_dip_figure(runs: Sequence[RunSeries], *, half_window_s: float = DIP_HALF_WINDOW_S
-                     ) -> object:
+                     ) -> Figure:
     """
     Zoom on where h is smallest: why a large alpha undershoots the boundary.
 
@@ -529,7 +629,7 @@ def build_dip_figure(runs: Sequence[RunSeries], *, half_window_s: float = DIP_HA
     tolerance_um = first.report.tolerance * UM_PER_M
     for run, color in zip(ordered, colors, strict=True):
         column, index = _lowest(run)
-        times = run.tip.times - run.tip.times[index]
+        times = run.tip_times - run.tip_times[index]
         near = np.abs(times) <= half_window_s
         dips.plot(times[near] * MS_PER_S, run.barrier[near, column] * UM_PER_M, color=color,
                   marker='.', markersize=3, linewidth=1.0,
@@ -550,26 +650,23 @@ def build_dip_figure(runs: Sequence[RunSeries], *, half_window_s: float = DIP_HA
     dips.legend(fontsize=7)
 
     column, index = _lowest(first)
-    spec = SafeSet.from_scenario(first.scenario).specs[column]
-    tip_at = {int(t): i for i, t in enumerate(first.pose_stamps_ns - first.pose_stamps_ns[0])}
+    barrier = SafeSet.from_scenario(first.scenario).barriers[column]
+    tip_at = {int(t): i for i, t in enumerate(first.pose_stamps_ns)}
+    tip_times = first.tip_times
     for key, series in (('safe', first.safe), ('current', first.current)):
-        offsets = np.round(series.times * NS_PER_S).astype(np.int64)
-        rows = np.array([tip_at.get(int(t), -1) for t in offsets])
-        keep = (rows >= 0) & (np.abs(series.times - first.tip.times[index]) <= half_window_s)
+        rows = np.array([tip_at.get(int(t), -1) for t in series.stamps_ns], dtype=np.int64)
+        series_times = first.seconds(series)
+        keep = (rows >= 0) & (np.abs(series_times - tip_times[index]) <= half_window_s)
         if not keep.any():
             continue
-        positions = first.tip.values[rows[keep]]
-        gradient = positions - np.asarray(spec.center)
-        gradient /= np.linalg.norm(gradient, axis=1, keepdims=True)
-        if spec.kind.value == 'depth':
-            gradient = -gradient
+        gradient = barrier.gradients(first.tip.values[rows[keep]])
         along = np.sum(gradient * series.values[keep], axis=1)
         label, color, style, width = VELOCITY_STYLES[key]
-        normal.plot((series.times[keep] - first.tip.times[index]) * MS_PER_S,
+        normal.plot((series_times[keep] - tip_times[index]) * MS_PER_S,
                     along * MM_PER_M, color=color, linestyle=style, linewidth=width,
                     marker='.', markersize=3, label=f'{label} along grad h')
-    near = np.abs(first.tip.times - first.tip.times[index]) <= half_window_s
-    normal.plot((first.tip.times[near] - first.tip.times[index]) * MS_PER_S,
+    near = np.abs(tip_times - tip_times[index]) <= half_window_s
+    normal.plot((tip_times[near] - tip_times[index]) * MS_PER_S,
                 -first.alpha * first.barrier[near, column] * MM_PER_M, color='tab:green',
                 linestyle='--', linewidth=1.2, label='CBF bound -alpha h')
     speeds = [abs(v) for line in normal.get_lines()[:-1] for v in line.get_ydata()]
@@ -599,7 +696,7 @@ def plot_bags(bags: Sequence[Path | str], output: Path | str) -> Path:
     return save_figure(build_figure(runs), output)
 
 
-def save_figure(figure: object, output: Path | str) -> Path:
+def save_figure(figure: Figure, output: Path | str) -> Path:
     """
     Write a figure as PNG.
 
@@ -618,9 +715,12 @@ def save_figure(figure: object, output: Path | str) -> Path:
 
 
 __all__ = [
+    'SHAPE_DRAWINGS',
+    'BarrierLook',
     'PlotError',
     'RunSeries',
-    'TimeSeries',
+    'ShapeDrawing',
+    'barrier_looks',
     'build_dip_figure',
     'build_figure',
     'check_overlay',
@@ -628,4 +728,5 @@ __all__ = [
     'plot_bags',
     'read_series',
     'save_figure',
+    'shape_drawing',
 ]

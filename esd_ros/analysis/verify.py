@@ -37,8 +37,9 @@ topic is used when it is there, and its section is empty, with a warning, when i
   safety filter's ``alpha`` parameter is declared or changed (a recorded ParameterEvent, in force
   for the samples stamped after it). Every recorded parameter change is listed.
 * **velocity loop** (/ee_twist, /safe_twist): the convergence rate ``lambda`` of the tracking
-  error ``x' - xs'`` estimated from the data, model-free, and whether ``lambda > alpha`` (the
-  precondition of the paper's Theorem 3). See :func:`tracking_rate`.
+  error ``x' - xs'`` estimated from the data, model-free, over consecutive plant ticks, and
+  whether ``lambda > alpha`` (the precondition of the paper's Theorem 3). See
+  :func:`esd_ros.analysis.rates.velocity_loop_rate` (``esd sweep`` reports the same).
 * **the cut** (/ee_pose, /reference_path): degrees swept around each removed tumor, clearance to
   its margin, deviation from the reference path during its loop.
 * **conservatism** (/safe_twist, /desired_twist, /reference): how often the filter changed the
@@ -66,6 +67,7 @@ from typing import Any
 
 import numpy as np
 
+from esd_ros.analysis.rates import LAMBDA_LOW_PERCENTILE, TrackingReport, velocity_loop_rate
 from esd_ros.bags.reader import (
     BagContents,
     BagReader,
@@ -73,10 +75,9 @@ from esd_ros.bags.reader import (
     Integrity,
     Keep,
     TopicInfo,
-    TopicRecords,
     leading_stamps_ns,
-    stamped_vectors,
 )
+from esd_ros.bags.signals import SIGNAL_TOPICS, RunSignals, TimeSeries, load_signals, typed_records
 from esd_ros.contract.exit_codes import (
     EXIT_INCOMPLETE,
     EXIT_SAFE,
@@ -98,14 +99,18 @@ from esd_ros.contract.topics import (
     SAFETY_FILTER,
     SCENARIO,
 )
+from esd_ros.contract.units import MM_PER_M, MS_PER_S, NS_PER_S
+from esd_ros.core.barriers import Barrier, BarrierKind, LatchRule, tumor_label
 from esd_ros.core.defaults import DEFAULT_ALPHA, DEFAULT_CHECK_TOLERANCE
 from esd_ros.core.disturbance import NOMINAL_SPEC
 from esd_ros.core.planner import CutPlanner, circle_basis, marking_plane_normal
-from esd_ros.core.safe_set import ConstraintKind, SafeSet, activation_mask_over_time
+from esd_ros.core.safe_set import SafeSet, activation_mask_over_time
 from esd_ros.core.scenario import Scenario, ScenarioError, parse_recorded_scenario
 
 SAFETY_TOLERANCE_M = 1e-6  # a sample with h < -1e-6 m is a violation
-NS_PER_S = 1e9
+# A constraint's ``kind`` in the report, a contract users parse: 'tumor' for what the tip is
+# kept out of (a margin), 'depth' for what it is kept inside (a shell), whatever the geometry.
+REPORT_KINDS = {BarrierKind.KEEP_OUT: 'tumor', BarrierKind.KEEP_IN: 'depth'}
 # "Filter active" is not on a topic: a tick is active when the safe velocity differs from the
 # desired one of the same stamp by more than this (m/s). NOMINAL ticks return the desired
 # velocity bit for bit, so any correction the QP makes is far above it.
@@ -135,27 +140,14 @@ MAX_PLAUSIBLE_POSITION_M = 1.0
 # may take off the closing of the loop).
 MIN_PATH_LENGTH_M = 1e-4
 MIN_SWEPT_DEGREES = 330.0
-# Velocity-loop rate: per-tick rates only from ticks whose tracking error is at least this many
-# times the 95th percentile of the one-tick fit residual (elsewhere the ratio is noise), and the
-# conservative rate is this percentile of them.
-LAMBDA_NOISE_FACTOR = 10.0
-LAMBDA_NOISE_PERCENTILE = 95.0
-LAMBDA_LOW_PERCENTILE = 5.0
-# A one-tick error ratio at or below this means "converged within the tick": the rate saturates
-# at -ln(floor)/dt instead of going to infinity.
-RHO_FLOOR = 1e-6
 # Points x segments evaluated at once when measuring the distance to the reference path.
 _DISTANCE_BLOCK = 1_000_000
-POSE_TYPE = 'geometry_msgs/msg/PoseStamped'
-TWIST_TYPE = 'geometry_msgs/msg/TwistStamped'
-POINT_TYPE = 'geometry_msgs/msg/PointStamped'
-PATH_TYPE = 'nav_msgs/msg/Path'
 STRING_TYPE = 'std_msgs/msg/String'
 DIAGNOSTICS_TYPE = 'diagnostic_msgs/msg/DiagnosticArray'
 PARAMETER_EVENT_TYPE = 'rcl_interfaces/msg/ParameterEvent'
 # Topics verification decodes whole; the others are only counted (and their stamps read).
 DECODED_TOPICS = (
-    SCENARIO, EE_POSE, EE_TWIST, SAFE_TWIST, DESIRED_TWIST, REFERENCE, REFERENCE_PATH,
+    *SIGNAL_TOPICS,  # /scenario, /ee_pose, the velocities, /reference and /reference_path
     DIAGNOSTICS,  # ~1 message per node per second: the plant's reports name its disturbance
     PARAMETER_EVENTS,  # declarations at startup, then one per `ros2 param set`
 )
@@ -270,10 +262,13 @@ class ConstraintReport:
     min_value: float | None        # m, over the enforced samples (None if never enforced)
     min_time: float | None         # s since the run's start
     violations: int                # enforced samples with h < -tolerance
-    kind: str = ConstraintKind.TUMOR.value
+    kind: str = REPORT_KINDS[BarrierKind.KEEP_OUT]   # report_kind() of the barrier
     first_enforced_time: float | None = None  # s: 0 for tumors, entry into a depth shell
     cbf_condition: CbfConditionReport | None = None
     command_condition: CommandConditionReport | None = None
+    # When the barrier is enforced; the text report says when a latched one was entered. Not in
+    # to_dict(): the JSON keys are a contract, and its kind already tells the rule.
+    latch: LatchRule = LatchRule.ALWAYS
 
 
 @dataclass(frozen=True)
@@ -286,20 +281,6 @@ class CutReport:
     median_path_deviation: float | None = None   # m, distance to the reference path
     max_path_deviation: float | None = None      # m
     path_source: str | None = None               # '/reference_path' or 'scenario'
-
-
-@dataclass(frozen=True)
-class TrackingReport:
-    """The velocity loop's convergence rate lambda (Theorem 3 needs lambda > alpha)."""
-
-    alpha: float                   # 1/s (the largest in force)
-    pairs: int                     # tick pairs (k, k+1) with x'_k, x'_{k+1} and xs'_k
-    lambda_fit: float | None       # 1/s, least squares over all pairs
-    lambda_low: float | None       # 1/s, LAMBDA_LOW_PERCENTILE of the per-tick rates
-    lambda_median: float | None    # 1/s, median of the per-tick rates
-    informative_pairs: int         # pairs whose error is well above the noise floor
-    noise_floor: float             # m/s, LAMBDA_NOISE_PERCENTILE of the fit residual
-    precondition_met: bool | None  # lambda_low (lambda_fit without informative pairs) > alpha
 
 
 @dataclass(frozen=True)
@@ -562,6 +543,8 @@ class VerificationReport:
     def to_dict(self) -> dict[str, Any]:
         """:return: a JSON-able dict (non-finite numbers as None), with the verdict."""
         data = asdict(self)
+        for constraint in data['constraints']:
+            del constraint['latch']
         data['safe'] = self.safe
         data['verdict'] = self.verdict.value
         data['exit_code'] = self.exit_code
@@ -589,55 +572,6 @@ def _json_safe(value: Any) -> Any:
     if isinstance(value, np.generic):
         return _json_safe(value.item())
     return value
-
-
-# --- Signals ------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class StampedSeries:
-    """Samples of a vector signal at unique, increasing header stamps."""
-
-    stamps_ns: np.ndarray          # (N,) int64, strictly increasing
-    values: np.ndarray             # (N, k)
-
-    @classmethod
-    def from_samples(cls, stamps_ns: np.ndarray, values: np.ndarray) -> StampedSeries:
-        """
-        Sort by stamp and keep the first sample of each repeated stamp.
-
-        :param stamps_ns: (N,) stamps in any order.
-        :param values: (N, k) values.
-        :return: the series.
-        """
-        stamps = np.asarray(stamps_ns, dtype=np.int64)
-        unique, first = np.unique(stamps, return_index=True)
-        return cls(unique, np.asarray(values, dtype=float).reshape(len(stamps), -1)[first])
-
-    def at(self, stamps_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """
-        Look the series up at given stamps.
-
-        :param stamps_ns: (M,) stamps.
-        :return: a mask (M,) of the stamps the series has, and the values (mask.sum(), k).
-        """
-        index = np.searchsorted(self.stamps_ns, stamps_ns)
-        index = np.minimum(index, max(len(self.stamps_ns) - 1, 0))
-        if len(self.stamps_ns) == 0:
-            return np.zeros(len(stamps_ns), dtype=bool), np.zeros((0, self.values.shape[1]))
-        mask = self.stamps_ns[index] == stamps_ns
-        return mask, self.values[index[mask]]
-
-
-@dataclass(frozen=True)
-class RunSignals:
-    """The optional signals of a run (None: the topic is not in the bag)."""
-
-    measured_velocity: StampedSeries | None = None   # /ee_twist linear, m/s
-    safe_velocity: StampedSeries | None = None       # /safe_twist linear, m/s
-    desired_velocity: StampedSeries | None = None    # /desired_twist linear, m/s
-    reference: StampedSeries | None = None           # /reference point, m
-    reference_path: np.ndarray | None = None         # (M, 3) /reference_path waypoints, m
 
 
 # --- Analyses (pure numpy) ----------------------------------------------------------------------
@@ -705,70 +639,6 @@ def cbf_condition(
     )
 
 
-def tracking_rate(
-    measured: StampedSeries, safe: StampedSeries, alpha: float
-) -> TrackingReport:
-    """
-    Estimate the velocity loop's convergence rate lambda, model-free, from the data.
-
-    In a tick the controller drives the tip velocity ``x'`` towards the safe velocity ``xs'_k``
-    it was given. With ``e_k = x'_k - xs'_k``, a loop converging at rate lambda leaves
-    ``x'_{k+1} - xs'_k = exp(-lambda dt) e_k`` after one tick. The fit is the least-squares
-    ratio ``rho = sum <x'_{k+1} - xs'_k, e_k> / sum |e_k|^2``, ``lambda = -ln(rho) / dt``; the
-    per-tick ratios give a distribution whose low percentile is the conservative estimate
-    (Theorem 3 needs the worst-case rate), taken only over ticks whose error is well above the
-    fit's residual (what the loop does not explain: Coriolis terms, disturbances, noise).
-
-    :param measured: tip velocity /ee_twist (m/s).
-    :param safe: commanded safe velocity /safe_twist (m/s), same stamps.
-    :param alpha: CBF gain (1/s).
-    :return: the report.
-    """
-    stamps = measured.stamps_ns
-    has_safe, safe_values = safe.at(stamps[:-1]) if len(stamps) > 1 else (np.zeros(0, bool), None)
-    empty = TrackingReport(alpha, 0, None, None, None, 0, 0.0, None)
-    if len(stamps) < 2 or not np.any(has_safe):
-        return empty
-    dt_all = np.diff(stamps) / NS_PER_S
-    period = float(np.median(dt_all))
-    # Only one-tick steps: across a gap the loop ran with commands the bag does not hold.
-    regular = has_safe & (np.abs(dt_all - period) <= PLANT_RATE_MATCH * period)
-    safe_full = np.zeros((len(stamps) - 1, measured.values.shape[1]))
-    safe_full[has_safe] = safe_values
-    error = (measured.values[:-1] - safe_full)[regular]
-    after = (measured.values[1:] - safe_full)[regular]
-    dt = dt_all[regular]
-    if len(error) == 0:
-        return empty
-    energy = np.einsum('ij,ij->i', error, error)
-    total = float(energy.sum())
-    if total == 0.0:
-        return TrackingReport(alpha, len(error), None, None, None, 0, 0.0, None)
-    projection = np.einsum('ij,ij->i', after, error)
-    rho = float(projection.sum()) / total
-    lambda_fit = -math.log(max(rho, RHO_FLOOR)) / period
-    residual = np.linalg.norm(after - rho * error, axis=1)
-    noise = float(np.percentile(residual, LAMBDA_NOISE_PERCENTILE))
-    informative = (energy > 0.0) & (np.sqrt(energy) >= LAMBDA_NOISE_FACTOR * noise)
-    low = median = None
-    if np.any(informative):
-        ratios = np.maximum(projection[informative] / energy[informative], RHO_FLOOR)
-        rates = -np.log(ratios) / dt[informative]
-        low = float(np.percentile(rates, LAMBDA_LOW_PERCENTILE))
-        median = float(np.median(rates))
-    judged = low if low is not None else lambda_fit
-    return TrackingReport(
-        alpha=alpha,
-        pairs=len(error),
-        lambda_fit=lambda_fit,
-        lambda_low=low,
-        lambda_median=median,
-        informative_pairs=int(informative.sum()),
-        noise_floor=noise,
-        precondition_met=bool(judged > alpha),
-    )
-
-
 def distance_to_polyline(points: np.ndarray, waypoints: np.ndarray) -> np.ndarray:
     """
     Distance from points to a piecewise-linear path.
@@ -797,6 +667,17 @@ def distance_to_polyline(points: np.ndarray, waypoints: np.ndarray) -> np.ndarra
     return result
 
 
+def report_kind(barrier: Barrier) -> str:
+    """
+    Name a barrier's kind as the report does.
+
+    :param barrier: a barrier of the safe set.
+    :return: ``'tumor'`` for a keep-out barrier, ``'depth'`` for a keep-in one (the JSON
+        report's ``kind``, unchanged since the constraints were only those two).
+    """
+    return REPORT_KINDS[barrier.kind]
+
+
 def _command_condition(
     safe_set: SafeSet,
     stamps: np.ndarray,
@@ -804,26 +685,21 @@ def _command_condition(
     positions: np.ndarray,
     values: np.ndarray,
     enforced: np.ndarray,
-    safe: StampedSeries,
+    safe: TimeSeries,
     alpha: np.ndarray,
 ) -> list[CommandConditionReport]:
     has, velocities = safe.at(stamps)
     reports = []
-    for column, spec in enumerate(safe_set.specs):
+    for column, barrier in enumerate(safe_set.barriers):
         mask = has & enforced[:, column]
-        sign = 1.0 if spec.kind is ConstraintKind.TUMOR else -1.0
-        offsets = positions[mask] - np.asarray(spec.center)
-        distance = np.linalg.norm(offsets, axis=1)
-        gradient = sign * np.divide(
-            offsets, distance[:, None], out=np.zeros_like(offsets), where=distance[:, None] > 0
-        )
+        gradient = barrier.gradients(positions[mask])
         residual = (np.einsum('ij,ij->i', gradient, velocities[enforced[has, column]])
                     + alpha[mask] * values[mask, column])
+        worst_value: float | None = None
+        worst_time: float | None = None
         if residual.size:
             worst = int(np.argmin(residual))
             worst_value, worst_time = float(residual[worst]), float(times[mask][worst])
-        else:
-            worst_value = worst_time = None
         reports.append(CommandConditionReport(
             samples=int(mask.sum()),
             tolerance=COMMAND_CHECK_TOLERANCE,
@@ -994,6 +870,7 @@ def _coverage(
     unique = np.unique(stamps_ns)
     steps = np.diff(unique) / NS_PER_S
     sample_period = float(np.median(steps)) if steps.size else None
+    period: float | None
     if facts.plant_rate_hz:
         period, period_source = 1.0 / facts.plant_rate_hz, f'{DIAGNOSTICS} {PLANT_RATE_KEY}'
     else:
@@ -1025,7 +902,7 @@ def _coverage(
                 more = f' ({gaps} gaps longer than {allowed:.3f} s)' if gaps > 1 else ''
                 problems.append(f'gap of {largest:.3f} s at t = {largest_at:.3f} s in '
                                 f'{EE_POSE}{more}')
-        if (facts.plant_rate_hz and sample_period is not None
+        if (facts.plant_rate_hz and sample_period is not None and period is not None
                 and sample_period > (1.0 + PLANT_RATE_MATCH) * period):
             problems.append(f'{EE_POSE} at {1.0 / sample_period:.1f} Hz, the plant ran at '
                             f'{facts.plant_rate_hz:.1f} Hz ({period_source}): most of its '
@@ -1054,8 +931,8 @@ def _task(positions: np.ndarray, cuts: Sequence[CutReport]) -> TaskReport:
         if len(positions) > 1 else 0.0
     problems = []
     if length < MIN_PATH_LENGTH_M:
-        problems.append(f'the tip never moved: its path is {length * 1e3:.4f} mm long '
-                        f'(at least {MIN_PATH_LENGTH_M * 1e3:g} mm expected)')
+        problems.append(f'the tip never moved: its path is {length * MM_PER_M:.4f} mm long '
+                        f'(at least {MIN_PATH_LENGTH_M * MM_PER_M:g} mm expected)')
     for cut in cuts:
         if not cut.swept_degrees >= MIN_SWEPT_DEGREES:
             problems.append(f'the cut around {cut.tumor} was not made: {cut.swept_degrees:.1f} '
@@ -1064,12 +941,13 @@ def _task(positions: np.ndarray, cuts: Sequence[CutReport]) -> TaskReport:
 
 
 def _cuts(
-    scenario: Scenario, planner: CutPlanner, times: np.ndarray, positions: np.ndarray,
-    signals: RunSignals,
+    scenario: Scenario, safe_set: SafeSet, planner: CutPlanner, times: np.ndarray,
+    positions: np.ndarray, signals: RunSignals,
 ) -> list[CutReport]:
     path_points, path_source = planner.path.waypoints, 'scenario'
     if signals.reference_path is not None and len(signals.reference_path):
         path_points, path_source = signals.reference_path, REFERENCE_PATH
+    by_label = {barrier.label: barrier for barrier in safe_set.barriers}
     cuts = []
     for window in planner.loop_windows:
         tumor = scenario.tumor(window.tumor)
@@ -1077,7 +955,8 @@ def _cuts(
         relative = positions[in_window] - np.asarray(tumor.center)
         e1, e2, _ = circle_basis(tuple(marking_plane_normal(tumor)))
         angles = np.arctan2(relative @ e2, relative @ e1)
-        clearance = np.linalg.norm(relative, axis=1) - tumor.margin
+        # The clearance is h of the tumor's margin: what the filter keeps >= 0.
+        clearance = by_label[tumor_label(tumor.name)].values(positions[in_window])
         deviation = distance_to_polyline(positions[in_window], path_points)
         cuts.append(CutReport(
             tumor=tumor.name,
@@ -1166,8 +1045,9 @@ def verify_trajectory(
 
     alpha = float(scenario.alpha) if scenario.alpha is not None else DEFAULT_ALPHA
     alpha_source = 'scenario' if scenario.alpha is not None else 'default'
-    alpha_events = [(event.stamp_ns, float(event.number)) for event in facts.parameter_events
-                    if _is_filter_alpha(event)]
+    # _is_filter_alpha keeps only events with a finite number.
+    alpha_events = [(event.stamp_ns, float(event.number or 0.0))
+                    for event in facts.parameter_events if _is_filter_alpha(event)]
     steps = np.diff(np.unique(time_ns))
     period_ns = (round(NS_PER_S / facts.plant_rate_hz) if facts.plant_rate_hz
                  else int(np.median(steps)) if steps.size else 0)
@@ -1188,38 +1068,40 @@ def verify_trajectory(
         ))
     constraints = []
     own: list[Finding] = []
-    for column, spec in enumerate(safe_set.specs):
+    for column, barrier in enumerate(safe_set.barriers):
         mask = enforced[:, column]
         column_values = values[mask, column]
+        min_value: float | None = None
+        min_time: float | None = None
+        first_time: float | None = None
         if column_values.size:
             index = int(np.argmin(column_values))
             min_value = float(column_values[index])
             min_time = float(times[mask][index])
             first_time = float(times[mask][0])
-        else:
-            min_value = min_time = first_time = None
         command = commands[column]
         if command is not None and command.violations:
             warnings.append(
-                f"{spec.label}: the safe velocity breaks grad h . xs' >= -alpha h on "
+                f"{barrier.label}: the safe velocity breaks grad h . xs' >= -alpha h on "
                 f'{command.violations} samples (worst {command.worst_residual:.3g} m/s at '
                 f't = {command.worst_time:.3f} s)'
             )
         violations = int((column_values < -tolerance).sum())
-        if violations:
+        if violations and min_value is not None:
             own.append(_finding(Verdict.UNSAFE, (
-                f'{spec.label}: {violations} samples with h < -{tolerance:g} m, min '
-                f'{min_value * 1e3:.4f} mm at t = {min_time:.3f} s')))
+                f'{barrier.label}: {violations} samples with h < -{tolerance:g} m, min '
+                f'{min_value * MM_PER_M:.4f} mm at t = {min_time:.3f} s')))
         constraints.append(ConstraintReport(
-            label=spec.label,
+            label=barrier.label,
             enforced_samples=int(mask.sum()),
             min_value=min_value,
             min_time=min_time,
             violations=violations,
-            kind=spec.kind.value,
+            kind=report_kind(barrier),
             first_enforced_time=first_time,
             cbf_condition=cbf_condition(times, values[:, column], mask, alphas),
             command_condition=command,
+            latch=barrier.latch,
         ))
     for problem in sample_check.problems:
         own.append(_finding(Verdict.UNVERIFIABLE, f'{problem}: not judged'))
@@ -1228,7 +1110,7 @@ def verify_trajectory(
                             f'none of the {all_ns.size} {EE_POSE} samples can be judged'))
 
     planner = CutPlanner(scenario)
-    cuts = _cuts(scenario, planner, times, positions, signals)
+    cuts = _cuts(scenario, safe_set, planner, times, positions, signals)
     task = _task(positions, cuts)
     coverage = _coverage(time_ns, start_ns, start_source, scenario, planner, facts)
     own.extend(_finding(Verdict.INCOMPLETE, problem) for problem in coverage.problems)
@@ -1237,12 +1119,16 @@ def verify_trajectory(
     tracking = None
     if signals.measured_velocity is not None and signals.safe_velocity is not None:
         largest_alpha = float(alphas.max()) if alphas.size else alpha
-        tracking = tracking_rate(signals.measured_velocity, signals.safe_velocity, largest_alpha)
+        tracking = velocity_loop_rate(signals.measured_velocity, signals.safe_velocity,
+                                      largest_alpha, period_ns)
         if tracking.precondition_met is False:
             warnings.append(
                 f'velocity loop: lambda {_rate(tracking)} 1/s is not above alpha '
                 f'{largest_alpha:g} 1/s: the precondition of Theorem 3 does not hold'
             )
+        elif tracking.pairs == 0:
+            warnings.append(f'velocity loop: no three consecutive plant ticks with {EE_TWIST} '
+                            f'and {SAFE_TWIST} (a decimated bag?): lambda not estimated')
         elif tracking.precondition_met is None:
             warnings.append('velocity loop: no tracking error in the bag: lambda not estimated')
     else:
@@ -1277,7 +1163,7 @@ def verify_trajectory(
 
 
 def _rate(tracking: TrackingReport) -> str:
-    value = tracking.lambda_low if tracking.lambda_low is not None else tracking.lambda_fit
+    value = tracking.judged
     return f'{value:.1f}' if value is not None else 'n/a'
 
 
@@ -1296,55 +1182,12 @@ def _completeness_warnings(report: CompletenessReport) -> list[str]:
     return warnings
 
 
-def _keep_policy(reader: BagReader):
+def _keep_policy(reader: BagReader) -> Callable[[TopicInfo], Keep]:
     def keep(info: TopicInfo) -> Keep:
         if info.name in DECODED_TOPICS:
             return Keep.DATA
         return Keep.HEAD if reader.has_leading_stamp(info.type_name) else Keep.NOTHING
     return keep
-
-
-def _typed_records(
-    contents: BagContents, topic: str, type_name: str, notes: list[str]
-) -> TopicRecords | None:
-    """Return an optional topic's records; None (and a note) when absent or of another type."""
-    records = contents.topics.get(topic)
-    if records is None or not records.data:
-        return None
-    if records.info.type_name != type_name:
-        notes.append(f'{topic}: expected {type_name}, the bag has '
-                     f'{records.info.type_name or "an untyped channel"}: not used')
-        return None
-    return records
-
-
-def _series(
-    contents: BagContents, topic: str, type_name: str, notes: list[str]
-) -> StampedSeries | None:
-    """Decode an optional stamped vector topic; None (and a note) when absent or unusable."""
-    records = _typed_records(contents, topic, type_name, notes)
-    if records is None:
-        return None
-    try:
-        stamps, values = stamped_vectors(records.data, type_name, topic=topic)
-    except BagReadError as err:
-        notes.append(f'{err}: {topic} not used')
-        return None
-    return StampedSeries.from_samples(stamps, values[:, :3])
-
-
-def _reference_path(contents: BagContents, notes: list[str]) -> np.ndarray | None:
-    """Decode the last /reference_path; None (and a note) when absent or unusable."""
-    records = _typed_records(contents, REFERENCE_PATH, PATH_TYPE, notes)
-    if records is None:
-        return None
-    try:
-        message = contents.deserialize(REFERENCE_PATH, records.data[-1])
-    except BagReadError as err:
-        notes.append(f'{err}: {REFERENCE_PATH} not used')
-        return None
-    points = [(p.pose.position.x, p.pose.position.y, p.pose.position.z) for p in message.poses]
-    return np.asarray(points, dtype=float).reshape(-1, 3) if points else None
 
 
 def completeness_report(contents: BagContents, plant_period_s: float | None) -> CompletenessReport:
@@ -1375,7 +1218,7 @@ def completeness_report(contents: BagContents, plant_period_s: float | None) -> 
             and abs(median - plant_period_s) <= PLANT_RATE_MATCH * plant_period_s
         )
         gaps, largest, missing = 0, None, 0
-        if at_rate:
+        if at_rate and plant_period_s:
             long = periods[periods > GAP_FACTOR * plant_period_s]
             gaps = int(long.size)
             largest = float(periods.max())
@@ -1433,10 +1276,9 @@ def verify_bag(
     poses = contents.topics.get(EE_POSE)
     if poses is None or not poses.data:
         raise BagReadError(f'{path}: no {EE_POSE} message: nothing to verify{damage}')
-    if poses.info.type_name != POSE_TYPE:
-        raise BagReadError(f'{path}: {EE_POSE}: expected {POSE_TYPE}, the bag has '
-                           f'{poses.info.type_name or "an untyped channel"}')
-    stamps, values = stamped_vectors(poses.data, POSE_TYPE, topic=f'{path}: {EE_POSE}')
+    loaded = load_signals(contents)
+    tip = loaded.tip_positions
+    stamps = loaded.pose_stamps_ns
     diagnostics = _recorded_diagnostics(contents)
     events, events_recorded = _parameter_events(contents, notes)
     run_start, run_start_source = _run_start(contents)
@@ -1456,28 +1298,23 @@ def verify_bag(
         common.append(_finding(Verdict.INCOMPLETE, (
             f'TRUNCATED: {contents.truncation}; judged on the {contents.message_count} '
             'messages read')))
+    plant_period: float | None
     if diagnostics.plant_rate_hz:
         plant_period = 1.0 / diagnostics.plant_rate_hz
     else:
         unique = np.unique(stamps)
         plant_period = float(np.median(np.diff(unique))) / NS_PER_S if unique.size > 1 else None
-    signals = RunSignals(
-        measured_velocity=_series(contents, EE_TWIST, TWIST_TYPE, notes),
-        safe_velocity=_series(contents, SAFE_TWIST, TWIST_TYPE, notes),
-        desired_velocity=_series(contents, DESIRED_TWIST, TWIST_TYPE, notes),
-        reference=_series(contents, REFERENCE, POINT_TYPE, notes),
-        reference_path=_reference_path(contents, notes),
-    )
+    notes.extend(loaded.notes)
     completeness = completeness_report(contents, plant_period)
     reports = [
         verify_trajectory(
             candidate,
             stamps,
-            values[:, :3],
+            tip,
             tolerance=tolerance,
             source=str(path),
             message_counts=contents.message_counts,
-            signals=signals,
+            signals=loaded,
             completeness=completeness,
             scenario_source=label,
             notes=notes,
@@ -1664,7 +1501,7 @@ def _parameter_events(
     :return: the events, and whether /parameter_events was recorded at all.
     """
     recorded = PARAMETER_EVENTS in contents.topics
-    records = _typed_records(contents, PARAMETER_EVENTS, PARAMETER_EVENT_TYPE, notes)
+    records = typed_records(contents, PARAMETER_EVENTS, PARAMETER_EVENT_TYPE, notes)
     if records is None:
         return [], recorded
     events = []
@@ -1713,7 +1550,7 @@ def _run_start(contents: BagContents) -> tuple[int | None, str]:
 
 
 def _mm(value: float | None, digits: int = 3) -> str:
-    return 'n/a' if value is None or not math.isfinite(value) else f'{value * 1e3:.{digits}f}'
+    return 'n/a' if value is None or not math.isfinite(value) else f'{value * MM_PER_M:.{digits}f}'
 
 
 def _seconds(value: float | None) -> str:
@@ -1728,9 +1565,9 @@ def _coverage_line(coverage: CoverageReport) -> str:
     claimed = ('no length claimed' if coverage.claimed_duration is None
                else f'of {coverage.claimed_duration:.3f} s')
     period = ('n/a' if coverage.plant_period is None
-              else f'{coverage.plant_period * 1e3:.3f} ms')
+              else f'{coverage.plant_period * MS_PER_S:.3f} ms')
     gap = ('' if coverage.largest_gap is None else
-           f', largest gap {coverage.largest_gap * 1e3:.3f} ms at t = '
+           f', largest gap {coverage.largest_gap * MS_PER_S:.3f} ms at t = '
            f'{coverage.largest_gap_time:.3f} s')
     dropped = (f', {coverage.dropped_periods} periods the plant dropped'
                if coverage.dropped_periods else '')
@@ -1758,12 +1595,13 @@ def format_report(report: VerificationReport) -> str:
             lines.append(f'{constraint.label:<24}{"never entered":>12}')
             continue
         lines.append(
-            f'{constraint.label:<24}{constraint.min_value * 1e3:>12.4f}'
+            f'{constraint.label:<24}{constraint.min_value * MM_PER_M:>12.4f}'
             f'{constraint.min_time:>10.3f}{constraint.enforced_samples:>10}'
             f'{constraint.violations:>18}'
         )
     for constraint in report.constraints:
-        if constraint.kind == ConstraintKind.DEPTH.value and constraint.min_value is not None:
+        if (constraint.latch is LatchRule.FROM_FIRST_INSIDE
+                and constraint.min_value is not None):
             lines.append(f'{constraint.label}: enforced from t = '
                          f'{constraint.first_enforced_time:.3f} s (first sample inside the shell)')
     if report.sample_check is not None:
@@ -1803,14 +1641,14 @@ def format_report(report: VerificationReport) -> str:
     task = report.task
     if task is not None:
         lines.append(
-            f'task: tip path {task.path_length * 1e3:.3f} mm, each cut >= '
+            f'task: tip path {task.path_length * MM_PER_M:.3f} mm, each cut >= '
             f'{task.min_swept_degrees:g} deg: {"done" if task.done else "NOT DONE"}'
         )
     conservatism = report.conservatism
     if conservatism is not None:
         integral = ('' if conservatism.integrated_deviation is None else
                     f', integral of |x - p_ref| while active '
-                    f'{conservatism.integrated_deviation * 1e3:.4f} mm s (mean '
+                    f'{conservatism.integrated_deviation * MM_PER_M:.4f} mm s (mean '
                     f'{_mm(conservatism.mean_active_deviation)} mm)')
         lines.append(
             f'filter active on {conservatism.active_fraction * 100:.1f} % of '
@@ -1830,7 +1668,7 @@ def format_report(report: VerificationReport) -> str:
         )
     if report.integrity is not None:
         lines.append(f'integrity: {report.integrity.description}')
-    if report.truncated:
+    if report.truncated and report.completeness is not None:
         lines.append(f'TRUNCATED: {report.completeness.truncation}; judged on the '
                      f'{report.completeness.messages} messages read')
     for candidate in report.scenario_candidates:
@@ -1884,7 +1722,6 @@ __all__ = [
     'RunSignals',
     'SampleCheckReport',
     'ScenarioCandidate',
-    'StampedSeries',
     'TaskReport',
     'TopicCompleteness',
     'TrackingReport',
@@ -1898,7 +1735,7 @@ __all__ = [
     'format_verdict',
     'strictest',
     'swept_degrees',
-    'tracking_rate',
+    'velocity_loop_rate',
     'verify_bag',
     'verify_trajectory',
 ]

@@ -18,7 +18,8 @@ never raised. The walk is also the fast path: a message it is not asked to keep 
 Decoding is the caller's choice: :meth:`BagContents.deserialize` (rosbags' typestore, with the
 bag's own message definitions for types it does not know), or the vectorised
 :func:`stamped_vectors` / :func:`leading_stamps_ns` for the fixed-layout stamped messages the
-verification reads by the ten thousand.
+verification reads by the ten thousand. A run's signals as time series (what verify, plots and
+the studies read) come from :func:`esd_ros.bags.signals.load_signals`, built on these.
 
 Only the bag is trusted: the scenario comes from /scenario, the tip from /ee_pose header stamps
 (not record times), so a bag recorded by anyone with the same topics can be judged.
@@ -34,7 +35,7 @@ the walk does not use, is not checked.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Collection, Iterator, Sequence
+from collections.abc import Callable, Collection, Generator, Iterator, Sequence
 from dataclasses import dataclass, field
 import enum
 import functools
@@ -53,7 +54,8 @@ import numpy as np
 from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
 import yaml
 
-from esd_ros.contract.topics import EE_POSE, SCENARIO
+from esd_ros.contract.errors import EsdError
+from esd_ros.contract.units import NS_PER_S
 
 MCAP_MAGIC = b'\x89MCAP0\r\n'
 METADATA_FILE = 'metadata.yaml'
@@ -67,7 +69,6 @@ CDR_HEADER_BYTES = 4
 STAMP_BYTES = 8
 HEAD_BYTES = CDR_HEADER_BYTES + STAMP_BYTES
 LEADING_STAMP_TYPES = ('std_msgs/msg/Header', 'builtin_interfaces/msg/Time')
-NS_PER_S = 1_000_000_000
 # Header + float64 fields: how many doubles follow the std_msgs/Header of each fixed-layout type.
 STAMPED_VECTOR_LENGTHS = {
     'geometry_msgs/msg/PoseStamped': 7,      # position xyz, orientation xyzw
@@ -93,7 +94,7 @@ _OP_FOOTER = int(Opcode.FOOTER)
 _OP_DATA_END = int(Opcode.DATA_END)
 
 
-class BagReadError(RuntimeError):
+class BagReadError(EsdError, RuntimeError):
     """The bag cannot be read or lacks what is needed; the message says what and where."""
 
 
@@ -432,7 +433,7 @@ class BagReader:
 
     def _walk_file(
         self, file: Path, stream: BinaryIO, state: _FileState
-    ) -> Iterator[tuple[str, int, bytes, int, int]]:
+    ) -> Generator[tuple[str, int, bytes, int, int], None, str | None]:
         """Walk one MCAP file; return None when it is complete, else what is missing."""
         size = os.fstat(stream.fileno()).st_size
         if size == 0:
@@ -622,7 +623,7 @@ def _split_chunk(body: bytes) -> tuple[str, int, int] | None:
     return compression, start + _U64.size, records_length
 
 
-class _CorruptChunkError(ValueError):
+class _CorruptChunkError(EsdError, ValueError):
     """A complete chunk whose records cannot be recovered (its bytes were damaged)."""
 
 
@@ -830,66 +831,7 @@ def _values_offset(message: bytes, order: str) -> int:
     return CDR_HEADER_BYTES + -(-relative // _DOUBLE_ALIGNMENT) * _DOUBLE_ALIGNMENT
 
 
-# --- The run-level helpers that verification and tests use -----------------------------------
-
-
-@dataclass
-class RecordedRun:
-    """What safety verification needs from a bag, at the least."""
-
-    path: Path
-    scenario_text: str | None
-    pose_stamps_ns: np.ndarray            # (N,) header stamps of /ee_pose
-    tip_positions: np.ndarray             # (N, 3)
-    message_counts: dict[str, int] = field(default_factory=dict)
-    truncated: bool = False
-    truncation: str | None = None
-
-
-def first_string(contents: BagContents, topic: str) -> str | None:
-    """
-    Return the text of the first std_msgs/String message of a topic.
-
-    :param contents: a read bag.
-    :param topic: e.g. /scenario.
-    :return: its ``data``, or None when the topic has no message.
-    """
-    records = contents.topics.get(topic)
-    if records is None or not records.data:
-        return None
-    if records.info.type_name != STRING_TYPE:
-        raise BagReadError(f'{contents.path}: {topic}: expected {STRING_TYPE}, the bag has '
-                           f'{records.info.type_name or "an untyped channel"}')
-    return str(contents.deserialize(topic, records.data[0]).data)
-
-
-def read_run(path: Path | str) -> RecordedRun:
-    """
-    Read the scenario and the tip trajectory of a recorded run.
-
-    :param path: bag directory or .mcap file.
-    :return: the run.
-    :raises BagReadError: when the bag cannot be read.
-    """
-    reader = BagReader(path)
-    contents = reader.read(
-        lambda info: Keep.DATA if info.name in (SCENARIO, EE_POSE) else Keep.NOTHING
-    )
-    poses = contents.topics.get(EE_POSE)
-    if poses is not None and poses.data:
-        stamps, values = stamped_vectors(poses.data, poses.info.type_name, topic=EE_POSE)
-        positions = values[:, :3]
-    else:
-        stamps, positions = np.zeros(0, dtype=np.int64), np.zeros((0, 3))
-    return RecordedRun(
-        path=Path(path),
-        scenario_text=first_string(contents, SCENARIO),
-        pose_stamps_ns=stamps,
-        tip_positions=positions,
-        message_counts=contents.message_counts,
-        truncated=contents.truncated,
-        truncation=contents.truncation,
-    )
+# --- Decoded messages, one by one (the run-level signals are in esd_ros.bags.signals) -------
 
 
 def iter_messages(path: Path, topics: set[str] | None = None) -> Iterator[tuple[str, int, Any]]:

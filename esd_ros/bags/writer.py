@@ -28,7 +28,7 @@ from pathlib import Path
 import struct
 import threading
 import time
-from typing import Protocol
+from typing import Final, Literal, Protocol, cast
 import zlib
 
 from rosbags.interfaces import (
@@ -41,9 +41,12 @@ from rosbags.interfaces import (
     QosTime,
 )
 from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
+from rosbags.rosbag2.storage_mcap import McapWriter
 from rosbags.typesys import Stores, get_typestore
 
-BAG_FORMAT_VERSION = 9
+from esd_ros.contract.errors import EsdError
+
+BAG_FORMAT_VERSION: Final[Literal[9]] = 9
 TYPESTORE = Stores.ROS2_KILTED
 DEFAULT_FLUSH_PERIOD_S = 0.25        # s of wall time: the bound on what a SIGKILL loses
 DEFAULT_MAX_CHUNK_BYTES = 256 * 1024  # uncompressed chunk size that forces a flush
@@ -90,7 +93,7 @@ class Compression(enum.Enum):
             raise ValueError(f'compression must be one of {accepted}, got {text!r}') from err
 
 
-class BagPathError(ValueError):
+class BagPathError(EsdError, ValueError):
     """The bag directory cannot be written."""
 
 
@@ -114,10 +117,18 @@ def check_bag_path(path: Path) -> None:
 class QosLike(Protocol):
     """What the writer reads of a QoS profile (an rclpy QoSProfile; rclpy is not imported)."""
 
-    history: enum.Enum
-    depth: int
-    reliability: enum.Enum
-    durability: enum.Enum
+    # Read-only: rclpy's QoSProfile exposes these as properties.
+    @property
+    def history(self) -> enum.Enum: ...
+
+    @property
+    def depth(self) -> int: ...
+
+    @property
+    def reliability(self) -> enum.Enum: ...
+
+    @property
+    def durability(self) -> enum.Enum: ...
 
 
 def _rosbag_qos(profile: QosLike) -> Qos:
@@ -168,7 +179,7 @@ class BagWriter:
             self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
         self._lock = threading.Lock()
         self._writer.open()
-        storage = self._writer.storage
+        storage = self._storage()
         # The data section's CRC runs over every byte before DataEnd: the magic and the header
         # rosbags has just written, then each chunk as it is written (see _close_chunk).
         storage.bio.flush()
@@ -184,6 +195,11 @@ class BagWriter:
     def path(self) -> Path:
         """:return: the bag directory."""
         return self._path
+
+    def _storage(self) -> McapWriter:
+        # Writer.storage is typed as the plugin protocol; with StoragePlugin.MCAP it is always
+        # rosbags' McapWriter, whose chunk and file this writer drives directly.
+        return cast(McapWriter, self._writer.storage)
 
     def add_topic(self, topic: str, type_name: str, qos: QosLike) -> Connection:
         """
@@ -211,7 +227,7 @@ class BagWriter:
         with self._lock:
             if self._closed:
                 return
-            storage = self._writer.storage
+            storage = self._storage()
             self._write_record(storage, connection.id, time_ns, serialized)
             now = time.monotonic()
             if (
@@ -220,7 +236,7 @@ class BagWriter:
             ):
                 self._flush(storage, now)
 
-    def _write_record(self, storage: object, channel: int, time_ns: int, data: bytes) -> None:
+    def _write_record(self, storage: McapWriter, channel: int, time_ns: int, data: bytes) -> None:
         # What rosbags' Writer.write and McapWriter.write do for one message, the same bytes
         # and bookkeeping (test_bag_writer compares the files), in one struct.pack instead of
         # six small BytesIO writes: ~5 us -> ~1.5 us per message, on every recorded message.
@@ -255,14 +271,14 @@ class BagWriter:
         with self._lock:
             now = time.monotonic()
             if not self._closed and now - self._last_flush >= self._flush_period_s:
-                self._flush(self._writer.storage, now)
+                self._flush(self._storage(), now)
 
     @property
     def flush_period_s(self) -> float:
         """:return: the longest time a written message stays unflushed (s, wall)."""
         return self._flush_period_s
 
-    def _flush(self, storage: object, now: float) -> None:
+    def _flush(self, storage: McapWriter, now: float) -> None:
         # rosbags' MCAP storage exposes no flush; closing its pending chunk early is what its own
         # 1 MiB rule does (rosbags is pinned to 0.11.x in setup.py for this).
         if storage.chunk.bio.tell():
@@ -271,12 +287,13 @@ class BagWriter:
             self.flushes += 1
         self._last_flush = now
 
-    def _close_chunk(self, storage: object) -> None:
+    def _close_chunk(self, storage: McapWriter) -> None:
         """Close the pending chunk as rosbags does, with its CRC, and extend the data CRC."""
         crc = zlib.crc32(storage.chunk.bio.getbuffer())
         file = storage.bio
         staging = _StagedFile(file.tell())
-        storage.bio = staging
+        # close_chunk only calls write() and tell() on its file, which _StagedFile provides.
+        storage.bio = staging  # type: ignore[assignment]
         try:
             storage.close_chunk()
         finally:
@@ -293,7 +310,7 @@ class BagWriter:
             if self._closed:
                 return
             self._closed = True
-            storage = self._writer.storage
+            storage = self._storage()
             if storage.chunk.bio.tell():
                 self._close_chunk(storage)
             chunks_end = storage.bio.tell()

@@ -21,6 +21,7 @@ COMMAND_MODULES = (
     'sweep',
     'robustness',
     'bench',
+    'schema',
 )
 
 

@@ -10,6 +10,7 @@ from pathlib import Path
 import sys
 from typing import Any, NoReturn
 
+from esd_ros.contract.errors import EsdError
 from esd_ros.contract.exit_codes import (  # noqa: F401 - re-exported for the subcommands
     EXIT_BAD_INPUT,
     EXIT_INCOMPLETE,
@@ -20,8 +21,8 @@ from esd_ros.contract.exit_codes import (  # noqa: F401 - re-exported for the su
     EXIT_UNSAFE,
     EXIT_UNVERIFIABLE,
 )
+from esd_ros.core.defaults import DEFAULT_SCENARIO
 
-DEFAULT_SCENARIO = 'scenario3'
 DEFAULT_BAG_ROOT = Path('bags')
 # One-line error messages: a quoted argument is cut to this many characters, a whole message to
 # this many (a node's reason, a library's exception).
@@ -150,7 +151,7 @@ def path_problem(text: str) -> str | None:
     return None
 
 
-class BadRunInput(Exception):
+class BadRunInput(EsdError):
     """A run's input was rejected; the message has been printed."""
 
 

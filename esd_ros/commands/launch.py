@@ -21,8 +21,7 @@ from esd_ros.commands.common import (
     positive_float,
     print_verdict,
 )
-
-NS_PER_S = 1_000_000_000
+from esd_ros.contract.units import NS_PER_S
 
 
 def fault_argument(text: str) -> Any:

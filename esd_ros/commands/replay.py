@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable
 import signal
 import threading
+from types import FrameType
+from typing import Any
 
 from esd_ros.commands.common import (
     EXIT_BAD_INPUT,
@@ -15,6 +18,10 @@ from esd_ros.commands.common import (
 )
 
 EXIT_DONE = 0
+
+
+# What signal.signal() takes and returns.
+SignalHandler = Callable[[int, FrameType | None], Any] | int | signal.Handlers | None
 
 
 def command_replay(args: argparse.Namespace) -> int:
@@ -36,7 +43,7 @@ def command_replay(args: argparse.Namespace) -> int:
     context = Context()
     # Our own SIGINT/SIGTERM handling: stop between two messages and close the node cleanly.
     rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
-    previous: dict[int, object] = {}
+    previous: dict[signal.Signals, SignalHandler] = {}
     try:
         try:
             replayer = BagReplayer(args.bag, options, context=context)

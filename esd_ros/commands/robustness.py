@@ -4,22 +4,16 @@
     esd robustness SCENARIO --seeds N --disturbance SPEC [--jobs J] [--json]
     esd robustness random --seeds 1000 [--jobs J]          # random scenarios, no disturbance
 
-The stated bound: under a torque bounded by D_i per joint the model-free loop u = -kd J^+ e
-tracks with a joint-velocity error <= D_i / kd_i (steady state), i.e. a tip-velocity error
-``e_max = max_x sum_i ||J_i(q)|| D_i / kd_i`` over the reference path, so the CBF condition
-degrades to ``h' >= -alpha h - e_max`` and ``h >= -gamma(||d||) = -e_max / alpha``. The robust
-variant adds that margin to every constraint (``disturbance_margin = e_max``), which restores
-``h >= 0`` in the same argument.
+Parse, call :mod:`esd_ros.analysis.robustness` (the stated bound h >= -gamma(||d||) and the
+studies), print.
 """
 
 from __future__ import annotations
 
 import argparse
-from dataclasses import replace
 import json
 import os
-
-import numpy as np
+from typing import Any
 
 from esd_ros.commands.common import (
     DEFAULT_SCENARIO,
@@ -31,34 +25,12 @@ from esd_ros.commands.common import (
     number,
     one_line,
 )
+from esd_ros.contract.units import MM_PER_M
 
 DEFAULT_SEEDS = 20
 MAX_SEEDS = 100_000        # runs of one study (each a few seconds of pure-numpy loop)
 MAX_SEED = 2**32 - 1       # the last seed a study may use
 MAX_JOBS = 64              # worker processes
-NOMINAL = 'nominal filter'
-ROBUST = 'robust (ISSf margin)'
-
-
-def tip_velocity_error_bound(scenario: object, spec: object, kd: np.ndarray) -> float:
-    """
-    Bound the tip-velocity tracking error a bounded joint torque causes (the stated gamma).
-
-    :param scenario: the scenario (its reference path spans the workspace used).
-    :param spec: the DisturbanceSpec.
-    :param kd: the controller's per-joint gains.
-    :return: e_max (m/s) = max over the path's waypoints of sum_i ||J e_i|| D_i / kd_i.
-    """
-    from esd_ros.core.planner import reference_waypoints
-    from esd_ros.core.robot import EndoscopeRobot
-
-    robot = EndoscopeRobot()
-    joint_error = np.asarray(spec.torque_bound) / kd  # per-joint velocity error bound
-    return max(
-        float(np.linalg.norm(robot.jacobian(robot.inverse_kinematics(point)), axis=0)
-              @ joint_error)
-        for point in reference_waypoints(scenario)
-    )
 
 
 def _argument_problem(args: argparse.Namespace) -> str | None:
@@ -95,18 +67,13 @@ def _argument_problem(args: argparse.Namespace) -> str | None:
 
 def command_robustness(args: argparse.Namespace) -> int:
     """Run the Monte Carlo study and print its table."""
-    from esd_ros.analysis.montecarlo import (
-        RANDOM_SCENARIOS,
-        disturbed_run,
-        random_run,
-        run_parallel,
-        summarize_random,
-        summarize_variants,
-    )
+    import numpy as np
+
+    from esd_ros.analysis.montecarlo import RANDOM_SCENARIOS
+    from esd_ros.analysis.robustness import disturbance_study, random_study, study_unsafe
     from esd_ros.core.controller import DEFAULT_KD
     from esd_ros.core.disturbance import DisturbanceSpecError, parse_disturbance
     from esd_ros.core.scenario import ScenarioError, load_scenario
-    from esd_ros.core.sim import SimConfig, effective_alpha
 
     problem = _argument_problem(args)
     if problem is not None:
@@ -117,47 +84,33 @@ def command_robustness(args: argparse.Namespace) -> int:
     except DisturbanceSpecError as err:
         error(f'--disturbance: {one_line(err)}')
         return EXIT_BAD_INPUT
-    config = SimConfig(duration=args.duration, disturbance=spec)
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     if args.scenario == RANDOM_SCENARIOS:
-        outcomes = run_parallel([(random_run, (seed, config)) for seed in seeds],
-                                jobs=args.jobs, progress=not args.json)
-        rows = summarize_random(outcomes)
-        result = {'study': 'random scenarios', 'disturbance': spec.to_spec(), 'rows': rows}
+        result = random_study(spec, seeds, duration=args.duration, jobs=args.jobs,
+                              progress=not args.json)
     else:
         try:
             scenario = load_scenario(args.scenario)
         except ScenarioError as err:
             error(str(err))
             return EXIT_BAD_INPUT
-        e_max = tip_velocity_error_bound(scenario, spec, np.asarray(DEFAULT_KD))
-        alpha = effective_alpha(scenario, None)
-        robust = replace(config, disturbance_margin=args.margin if args.margin is not None
-                         else e_max, issf_epsilon=args.issf_epsilon)
-        tasks = [(disturbed_run, (scenario, config, seed, NOMINAL)) for seed in seeds]
-        tasks += [(disturbed_run, (scenario, robust, seed, ROBUST)) for seed in seeds]
-        outcomes = run_parallel(tasks, jobs=args.jobs, progress=not args.json)
-        rows = summarize_variants(outcomes)
-        result = {
-            'study': 'disturbance', 'scenario': scenario.name, 'disturbance': spec.to_spec(),
-            'torque_bound_inf': max(spec.torque_bound), 'alpha': alpha,
-            'tip_velocity_error_bound_m_s': e_max, 'gamma_m': e_max / alpha,
-            'robust_margin_m_s': robust.disturbance_margin, 'rows': rows,
-        }
+        result = disturbance_study(scenario, spec, seeds, np.asarray(DEFAULT_KD),
+                                   duration=args.duration, margin=args.margin,
+                                   issf_epsilon=args.issf_epsilon, jobs=args.jobs,
+                                   progress=not args.json)
     if args.json:
         print(json.dumps(result))
     else:
         print(format_result(result))
-    unsafe = any(row['unsafe_runs'] for row in rows
-                 if row.get('variant', ROBUST) == ROBUST or args.scenario == RANDOM_SCENARIOS)
-    return EXIT_UNSAFE if unsafe else EXIT_SAFE
+    return EXIT_UNSAFE if study_unsafe(result) else EXIT_SAFE
 
 
-def format_result(result: dict) -> str:
+def format_result(result: dict[str, Any]) -> str:
     """
     Format a study's result as a table.
 
-    :param result: from :func:`command_robustness`.
+    :param result: from :func:`esd_ros.analysis.robustness.disturbance_study` or
+        :func:`~esd_ros.analysis.robustness.random_study`.
     :return: the text.
     """
     lines = [f'{result["study"]}: disturbance {result["disturbance"]}']
@@ -165,20 +118,21 @@ def format_result(result: dict) -> str:
         lines.append(
             f'scenario {result["scenario"]}, alpha {result["alpha"]} 1/s, ||d||_inf '
             f'{result["torque_bound_inf"]:g}, e_max {result["tip_velocity_error_bound_m_s"]:.3g} '
-            f'm/s, stated bound h >= -gamma = {-result["gamma_m"] * 1e3:.4f} mm'
+            f'm/s, stated bound h >= -gamma = {-result["gamma_m"] * MM_PER_M:.4f} mm'
         )
         lines.append(f'{"variant":<24}{"runs":>6}{"unsafe":>8}{"worst min h (mm)":>18}'
                      f'{"median min h (mm)":>19}')
         for row in result['rows']:
-            worst, median = row['worst_min_h_m'] * 1e3, row['median_min_h_m'] * 1e3
+            worst, median = row['worst_min_h_m'] * MM_PER_M, row['median_min_h_m'] * MM_PER_M
             lines.append(f'{row["variant"]:<24}{row["runs"]:>6}{row["unsafe_runs"]:>8}'
                          f'{worst:>18.4f}{median:>19.4f}')
     else:
         lines.append(f'{"group":<28}{"runs":>6}{"unsafe":>8}{"worst min h (mm)":>18}'
                      f'{"median swept (deg)":>20}')
         for row in result['rows']:
+            worst = row['worst_min_h_m'] * MM_PER_M
             lines.append(f'{row["group"]:<28}{row["runs"]:>6}{row["unsafe_runs"]:>8}'
-                         f'{row["worst_min_h_m"] * 1e3:>18.4f}{row["median_swept_deg"]:>20.1f}')
+                         f'{worst:>18.4f}{row["median_swept_deg"]:>20.1f}')
     return '\n'.join(lines)
 
 

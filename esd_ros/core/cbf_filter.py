@@ -8,7 +8,7 @@ Every control tick solves::
 
 The bracketed terms are off by default. ``issf_epsilon`` (epsilon, s/m) adds the input-to-state
 safety term of Kolathaya & Ames (IEEE L-CSS 2019): with a velocity disturbance d the closed loop
-keeps h >= -epsilon ||d||_inf^2 / (4 alpha); with ||grad h|| = 1 (every barrier here) the term is
+keeps h >= -epsilon ||d||_inf^2 / (4 alpha); with ||grad h|| = 1 (every sphere barrier) the term is
 a constant 1/epsilon m/s of extra clearance rate. ``disturbance_margin`` (delta, m/s) makes the
 constraint robust to any velocity disturbance ||d|| <= delta: grad h . (v + d) >= -alpha h still.
 
@@ -165,7 +165,7 @@ class CbfSafetyFilter:
         :raises ValueError: If a parameter is out of range, or the solver (or a fallback) is
             unknown or the solver is not available here (e.g. quadprog not installed).
         """
-        if isinstance(num_constraints, bool) or not isinstance(num_constraints, numbers.Integral):
+        if not _is_integer(num_constraints):
             raise TypeError(f'num_constraints must be an integer, got {num_constraints!r}')
         if num_constraints < 0:
             raise ValueError(f'num_constraints must be >= 0, got {num_constraints!r}')
@@ -385,7 +385,7 @@ class CbfSafetyFilter:
     def _validated(
         self, desired_velocity: Any, barrier_values: Any, barrier_gradients: Any, active: Any
     ) -> tuple[list[float], list[float], list[list[float]], list[bool], list[int] | None, float,
-               tuple[np.ndarray, np.ndarray]] | None:
+               tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] | None:
         """
         Convert and check the inputs of :meth:`filter`.
 
@@ -397,7 +397,7 @@ class CbfSafetyFilter:
             magnitude): the desired velocity, values, gradient rows and mask as Python floats
             and bools (the filter computes on those), ``None`` if every row is active or else the
             list of active rows, an upper bound of every ``|gradient component|``, and the
-            (values, gradients) float64 arrays; else ``None``.
+            (desired, values, gradients, mask) arrays (float64, mask as given); else ``None``.
         """
         m = self._m
         try:
@@ -440,6 +440,20 @@ class CbfSafetyFilter:
             rows = [index for index, flag in enumerate(flags) if flag]
         return (desired_floats, value_floats, gradients.tolist(), flags, rows, largest_gradient,
                 (desired, values, gradients, mask))
+
+
+def _is_integer(value: object) -> bool:
+    """
+    Tell whether a value is an integer (bools excluded).
+
+    A function rather than an inline ``isinstance``: narrowing an ``int`` parameter with
+    ``numbers.Integral`` makes mypy give up on every attribute ``__init__`` sets.
+
+    :param value: Anything.
+    :return: True for int-like values (``int``, numpy integers) other than bool.
+    """
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
 
 def _is_real(value: Any) -> bool:
     """

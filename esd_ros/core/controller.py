@@ -12,7 +12,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from esd_ros.core.robot import EndoscopeRobot, _as_float3
+from esd_ros.core.robot import ArrayLike3, EndoscopeRobot, _as_float3
 
 JOINT_COUNT = 3
 # det J = r lend cos(theta2) cos(theta3) (m^2): ~4.6e-4 in the cutting workspace, ~1e-5 at the
@@ -65,7 +65,8 @@ class VelocityController:
         """
         return self._robot.jacobian(q) @ np.asarray(qd, dtype=float)
 
-    def effort(self, q: np.ndarray, qd: np.ndarray, safe_velocity: np.ndarray) -> np.ndarray:
+    def effort(self, q: np.ndarray, qd: np.ndarray,
+               safe_velocity: ArrayLike3) -> np.ndarray:
         """
         Joint efforts that drive the tip velocity towards the safe velocity.
 

@@ -33,6 +33,8 @@ import math
 
 import numpy as np
 
+from esd_ros.contract.errors import EsdError
+
 JOINT_COUNT = 3
 # Bouc-Wen shape (Ismail et al. 2009 notation): z' = A u' - beta |u'| |z|^(n-1) z - gamma u' |z|^n.
 # With A = 1 and beta + gamma = 1 / u_ref the loop saturates at |z| ~ u_ref: a hysteresis loop
@@ -55,7 +57,7 @@ class TorqueKind(enum.Enum):
     RANDOM = 'random'
 
 
-class DisturbanceSpecError(ValueError):
+class DisturbanceSpecError(EsdError, ValueError):
     """A SPEC string that cannot be used: names the part and what is wrong."""
 
 
@@ -119,7 +121,11 @@ def parse_disturbance(spec: str) -> DisturbanceSpec:
     :return: the validated spec.
     :raises DisturbanceSpecError: naming the part that is wrong.
     """
-    fields: dict[str, object] = {}
+    given: set[str] = set()
+    kind, frequency = TorqueKind.NONE, 0.0
+    bounds: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    position_noise, velocity_noise = 0.0, 0.0
+    hysteresis, delay, seed = 0.0, 0.0, 0
     text = spec.strip()
     if text in ('', NOMINAL_SPEC):
         return DisturbanceSpec()
@@ -130,8 +136,9 @@ def parse_disturbance(spec: str) -> DisturbanceSpec:
         if not separator:
             raise DisturbanceSpecError(f'{part!r}: expected key=value')
         key = key.strip()
-        if key in fields:
+        if key in given:
             raise DisturbanceSpecError(f'{part!r}: {key!r} given twice')
+        given.add(key)
         if key == 'torque':
             kind_text, colon, rest = value.partition(':')
             try:
@@ -143,9 +150,10 @@ def parse_disturbance(spec: str) -> DisturbanceSpec:
             if not colon or kind is TorqueKind.NONE:
                 raise DisturbanceSpecError(f'{part!r}: expected torque=KIND:D1,D2,D3[@F]')
             bounds_text, at, frequency_text = rest.partition('@')
-            bounds = [_number(item, part) for item in bounds_text.split(',')]
-            if len(bounds) != JOINT_COUNT:
+            given_bounds = [_number(item, part) for item in bounds_text.split(',')]
+            if len(given_bounds) != JOINT_COUNT:
                 raise DisturbanceSpecError(f'{part!r}: give {JOINT_COUNT} bounds (one per joint)')
+            bounds = (given_bounds[0], given_bounds[1], given_bounds[2])
             if kind is TorqueKind.CONSTANT:
                 if at:
                     raise DisturbanceSpecError(f'{part!r}: a constant torque has no frequency')
@@ -156,39 +164,36 @@ def parse_disturbance(spec: str) -> DisturbanceSpec:
                 frequency = _number(frequency_text, part)
                 if frequency <= 0.0:
                     raise DisturbanceSpecError(f'{part!r}: the frequency must be > 0 Hz')
-            fields[key] = (kind, tuple(bounds), frequency)
         elif key == 'noise':
             values = [_number(item, part) for item in value.split(',')]
             if len(values) != 2:
                 raise DisturbanceSpecError(f'{part!r}: expected noise=POSITION,VELOCITY')
-            fields[key] = tuple(values)
+            position_noise, velocity_noise = values
         elif key == 'hysteresis':
             share = _number(value, part)
             if share > 1.0:
                 raise DisturbanceSpecError(f'{part!r}: the hysteretic share must be <= 1')
-            fields[key] = share
+            hysteresis = share
         elif key == 'delay':
-            fields[key] = _number(value, part)
+            delay = _number(value, part)
         elif key == 'seed':
             try:
-                fields[key] = int(value)
+                seed = int(value)
             except ValueError as err:
                 raise DisturbanceSpecError(f'{part!r}: the seed must be an integer') from err
         else:
             raise DisturbanceSpecError(
                 f'{part!r}: unknown part {key!r} (torque, noise, hysteresis, delay, seed)'
             )
-    kind, bounds, frequency = fields.get('torque', (TorqueKind.NONE, (0.0,) * 3, 0.0))
-    position_noise, velocity_noise = fields.get('noise', (0.0, 0.0))
     return DisturbanceSpec(
         torque_kind=kind,
         torque_bound=bounds,
         torque_frequency=frequency,
         position_noise=position_noise,
         velocity_noise=velocity_noise,
-        hysteresis=fields.get('hysteresis', 0.0),
-        delay=fields.get('delay', 0.0),
-        seed=fields.get('seed', 0),
+        hysteresis=hysteresis,
+        delay=delay,
+        seed=seed,
     )
 
 

@@ -22,27 +22,28 @@ has stopped, and how far it went: measured on the model, at the fault times samp
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 import enum
 import math
 
 import numpy as np
 
+from esd_ros.contract.units import NS_PER_S
 from esd_ros.core.brake import JointBrake, stopping_distance
 from esd_ros.core.cbf_filter import CbfSafetyFilter
 from esd_ros.core.controller import VelocityController
-from esd_ros.core.defaults import DEFAULT_INPUT_TIMEOUT_S
+from esd_ros.core.defaults import DEFAULT_INPUT_TIMEOUT_S, ZERO_VELOCITY
 from esd_ros.core.limits import JointLimitedRobot, guard_effort
 from esd_ros.core.plant import EndoscopePlant
-from esd_ros.core.safe_set import SafeSet
+from esd_ros.core.safe_set import ConstraintActivation, SafeSet
 from esd_ros.core.scenario import Scenario
 from esd_ros.core.sim import SimConfig, SimTrajectory, effective_alpha, simulate
-from esd_ros.core.timebase import NANOSECONDS_PER_SECOND, period_ns
+from esd_ros.core.timebase import period_ns
 
 DEFAULT_COMMAND_HOLD_S = 0.002   # the plant's default (esd_ros/ros/nodes/endoscope_plant.py)
 STOPPED_SPEED = 1e-7             # m/s: below this the tip counts as stopped
 MAX_HORIZON_S = 1.0              # s after the fault at most (the brake stops it in ~0.1 s)
-ZERO_VELOCITY = (0.0, 0.0, 0.0)
 
 
 class FaultStage(enum.Enum):
@@ -65,10 +66,16 @@ class FaultOutcome:
     stop_s: float             # time from the fault until stopped (s)
 
 
-def _enforced(values: np.ndarray, depth_columns: np.ndarray, entered: np.ndarray) -> float:
-    """:return: the smallest h over the constraints in force (a shell once it was entered)."""
-    entered |= depth_columns & (values >= 0.0)
-    in_force = ~depth_columns | entered
+def _enforced(values: np.ndarray, activation: ConstraintActivation) -> float:
+    """
+    Latch the constraints the tip is now inside and take the smallest h over those in force.
+
+    :param values: barrier values (m,) at the tip (m).
+    :param activation: the latches so far (the filter's rule: a latched row once entered),
+        updated with ``values``.
+    :return: the smallest h over the constraints in force (m), inf when none is.
+    """
+    in_force = activation.update(values)
     return float(values[in_force].min()) if in_force.any() else math.inf
 
 
@@ -99,13 +106,12 @@ def fault_sweep(
     robot = JointLimitedRobot()
     limits = robot.limits
     safe_set = SafeSet.from_scenario(scenario)
-    depth_columns = safe_set.is_depth
     controller = VelocityController(robot, config.kd)
     brake = JointBrake.for_rate(config.rate_hz, limits)
     slowest_decay = min(brake.decay_rates()[0],
                         JointBrake(config.kd, limits).decay_rates()[0])
     tick_ns = period_ns(config.rate_hz)
-    dt = tick_ns / NANOSECONDS_PER_SECOND
+    dt = tick_ns / NS_PER_S
     timeout_ticks = math.floor(input_timeout_s / dt + 1e-9)
     hold_ticks = math.floor(command_hold_s / dt + 1e-9)
     horizon_ticks = round(MAX_HORIZON_S / dt)
@@ -114,16 +120,17 @@ def fault_sweep(
                           check_tolerance=config.check_tolerance, solver=config.solver)
     detect_s = (timeout_ticks + 1) * dt
     outcomes = []
-    entered_before = np.zeros(safe_set.size, dtype=bool)
+    # What the nominal run has latched up to each fault time; each fault continues from a copy.
+    nominal_activation = ConstraintActivation(safe_set)
     barrier = nominal.barrier_values
     for fault_tick in range(1, len(nominal.time_ns) - 1):
-        entered_before |= depth_columns & (barrier[fault_tick] >= 0.0)
+        nominal_activation.update(barrier[fault_tick])
         if fault_tick % every_ticks:
             continue
         last = fault_tick - 1   # the stage's last output was for this tick
         plant = EndoscopePlant(robot, nominal.joint_positions[fault_tick], tick_ns,
                                joint_velocities=nominal.joint_velocities[fault_tick])
-        entered = entered_before.copy()
+        activation = copy.deepcopy(nominal_activation)
         state = plant.state
         speed0 = float(np.linalg.norm(state.tip_velocity))
         # The tip can speed up towards the last command before the brake: the stalled stage's
@@ -135,11 +142,13 @@ def fault_sweep(
             FaultStage.VELOCITY_CONTROLLER: nominal.safe_velocities[last],
         }[stage]
         bound_speed = max(speed0, float(np.linalg.norm(commanded)))
-        h0 = _enforced(safe_set.evaluate(state.tip_position)[0], depth_columns, entered)
+        h0 = _enforced(safe_set.evaluate(state.tip_position)[0], activation)
         min_h, travel, stop_ticks = h0, 0.0, horizon_ticks
         for step in range(horizon_ticks):
             state = plant.state
             q, qd = state.joint_positions, state.joint_velocities
+            effort: np.ndarray | tuple[float, float, float]
+            safe: np.ndarray | tuple[float, float, float]
             if stage is FaultStage.VELOCITY_CONTROLLER:
                 if step < hold_ticks:
                     effort = nominal.efforts[last]
@@ -154,22 +163,20 @@ def fault_sweep(
                     safe = nominal.safe_velocities[last]
                 else:
                     values, gradients = safe_set.evaluate(state.tip_position)
-                    active = ~depth_columns | entered
                     safe = cbf.filter(nominal.desired_velocities[last], values, gradients,
-                                      active).safe_velocity
+                                      activation.active).safe_velocity
                 effort, _ = guard_effort(q, qd, controller.effort(q, qd, safe), limits)
             before = state.tip_position
             plant.step(effort)
             after = plant.state
             travel += float(np.linalg.norm(after.tip_position - before))
-            min_h = min(min_h, _enforced(safe_set.evaluate(after.tip_position)[0],
-                                         depth_columns, entered))
+            min_h = min(min_h, _enforced(safe_set.evaluate(after.tip_position)[0], activation))
             if step >= timeout_ticks and np.linalg.norm(after.tip_velocity) < STOPPED_SPEED:
                 stop_ticks = step + 1
                 break
         outcomes.append(FaultOutcome(
             stage=stage,
-            fault_s=nominal.time_ns[fault_tick] / NANOSECONDS_PER_SECOND,
+            fault_s=nominal.time_ns[fault_tick] / NS_PER_S,
             speed_at_fault=speed0,
             min_h=min_h,
             h_at_fault=h0,

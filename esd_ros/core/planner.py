@@ -15,6 +15,7 @@ import math
 
 import numpy as np
 
+from esd_ros.core.defaults import ZERO_VELOCITY
 from esd_ros.core.scenario import Scenario, Tumor, Vector3
 
 DEFAULT_KP = 2.0  # 1/s, position feedback of the desired velocity
@@ -23,7 +24,6 @@ PATH_TAIL_S = 2.0  # s, default run length beyond the end of the path
 _GEOMETRY_EPSILON = 1e-12
 # +x projected on the circle plane shorter than this means the normal is along x: use +y.
 _BASIS_EPSILON = 1e-9
-_ZERO_VELOCITY = (0.0, 0.0, 0.0)
 _FLOAT64 = np.dtype(np.float64)
 
 
@@ -177,11 +177,11 @@ class ReferencePath:
             unit = (points[index + 1] - points[index]) / length
             start = tuple(points[index].tolist())
             velocity = tuple((unit * self._speed).tolist())
-            self._segments.append((start, velocity, elapsed))  # type: ignore[arg-type]
+            self._segments.append((start, velocity, elapsed))
             self._segment_starts.append(elapsed)
             elapsed += float(length) / self._speed
         self._total_time = elapsed
-        self._end: Vector3 = tuple(points[-1].tolist())  # type: ignore[assignment]
+        self._end: Vector3 = tuple(points[-1].tolist())
 
     @property
     def waypoints(self) -> np.ndarray:
@@ -226,9 +226,9 @@ class ReferencePath:
         :return: (p_ref (m), p_ref' (m/s)) as float tuples.
         """
         if not self._segments or time >= self._total_time:
-            return self._end, _ZERO_VELOCITY
+            return self._end, ZERO_VELOCITY
         if time < 0.0:
-            return self._segments[0][0], _ZERO_VELOCITY
+            return self._segments[0][0], ZERO_VELOCITY
         index = bisect_right(self._segment_starts, time) - 1
         (x, y, z), velocity, t_start = self._segments[index]
         elapsed = time - t_start

@@ -14,7 +14,7 @@ import math
 import numpy as np
 
 from esd_ros.core.disturbance import Disturbance
-from esd_ros.core.robot import EndoscopeRobot
+from esd_ros.core.robot import ArrayLike3, EndoscopeRobot
 from esd_ros.core.timebase import seconds
 
 JOINT_COUNT = 3
@@ -107,7 +107,7 @@ class EndoscopePlant:
     def __init__(
         self,
         robot: EndoscopeRobot,
-        joint_positions: Sequence[float],
+        joint_positions: Sequence[float] | np.ndarray,
         period_ns: int,
         *,
         joint_velocities: Sequence[float] = (0.0, 0.0, 0.0),
@@ -210,7 +210,7 @@ class EndoscopePlant:
             )
         return self._state
 
-    def step(self, effort: Sequence[float]) -> PlantState:
+    def step(self, effort: ArrayLike3) -> PlantState:
         """
         Advance one period with a constant effort.
 

@@ -32,6 +32,8 @@ import math
 
 import numpy as np
 
+from esd_ros.contract.errors import EsdError
+
 JOINT_NAMES: tuple[str, str, str] = ('d1', 'theta2', 'theta3')
 
 # Three floats: a numpy array of shape (3,) or any sequence of three numbers.
@@ -176,8 +178,9 @@ def tube_links(l1: float = DEFAULT_L1, l2: float = DEFAULT_L2, lend: float = DEF
     :param density: Material density in kg/m^3.
     :return: ``(link1, link2, link3)`` inertias, each in its own link frame.
     """
-    return tuple(LinkInertia.tube(length, outer_diameter, inner_diameter, density)
-                 for length in (l1, l2, lend))
+    return (LinkInertia.tube(l1, outer_diameter, inner_diameter, density),
+            LinkInertia.tube(l2, outer_diameter, inner_diameter, density),
+            LinkInertia.tube(lend, outer_diameter, inner_diameter, density))
 
 
 @dataclass(frozen=True)
@@ -325,7 +328,7 @@ class RobotParameters:
                    joint_limits=JointLimits() if joint_limits is None else joint_limits)
 
 
-class UnreachableError(ValueError):
+class UnreachableError(EsdError, ValueError):
     """A Cartesian target has no inverse-kinematics solution within the joint limits."""
 
 
@@ -680,7 +683,7 @@ class EndoscopeRobot:
         return -(self._gx * moment_x + self._gy * moment_y + self._gz * moment_z)
 
     def _accelerations(self, t2: float, t3: float, v0: float, v1: float, v2: float,
-                       tau: tuple[float, float, float]) -> tuple[float, float, float]:
+                       tau: Sequence[float]) -> tuple[float, float, float]:
         """
         Solve ``M qdd = tau - C qd - g`` with an unrolled 3x3 Cholesky factorisation.
 

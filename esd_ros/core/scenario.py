@@ -6,33 +6,60 @@ tip, the reference speed and the optional depth shell (docs/design.md section 5)
 validated before anything moves; a malformed file raises :class:`ScenarioError` naming the file,
 the field and the problem, on one line.
 
-Two layers of checks:
+Three layers of checks:
 
-- :func:`scenario_from_dict`, the schema: types, required fields, names, and every number within
-  the bounds of :mod:`esd_ros.core.bounds` (speed, duration, alpha, counts, coordinates);
+- the bounded YAML loader: one document, bounded in size, nesting and alias expansion, no
+  duplicate keys;
+- the schema, :class:`ScenarioFile` and the pydantic models below it: types, required and
+  unknown fields, names, every number within the bounds of :mod:`esd_ros.core.bounds` (speed,
+  duration, alpha, counts, coordinates) and the rules between fields of the file (`points` or
+  `count`, tumors named once, the start outside every margin, the depth shell around a removed
+  tumor). :func:`scenario_from_dict` applies it and turns pydantic's errors into the one-line
+  :class:`ScenarioError`; :func:`scenario_json_schema` is the same schema as JSON Schema
+  (`esd schema`, shipped as config/scenario.schema.json for editors);
 - :func:`check_feasible`, what the robot can do: tumors apart, every marking point and the start
   inside the robot's operating box, no marking point at a tumor centre, loops that enclose an
   area, marking points inside the depth shell, and a path that ends within MAX_DURATION_S.
 
-:func:`load_scenario` and :func:`parse_scenario` (files and /scenario text) apply both, on a YAML
-document bounded in size, nesting and alias expansion.
+:func:`load_scenario` and :func:`parse_scenario` (files and /scenario text) apply all three.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
+import copy
 from dataclasses import dataclass
+import functools
 import math
 from pathlib import Path
 import re
 import reprlib
-from typing import Any, NoReturn
+from typing import Annotated, Any, NoReturn
 import unicodedata
 
 import numpy as np
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    StrictBool,
+    StrictFloat,
+    StrictInt,
+    StrictStr,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
+from pydantic_core import ErrorDetails, PydanticCustomError
 import yaml
 
+from esd_ros.contract.errors import EsdError
+from esd_ros.contract.units import MM_PER_M
 from esd_ros.core.bounds import (
+    ALPHA_LOOP_FRACTION,
     CENTRE_EXCLUSION_FRACTION,
     MAX_DESCRIPTION_LENGTH,
     MAX_DURATION_S,
@@ -57,6 +84,7 @@ Vector3 = tuple[float, float, float]
 DEFAULT_CLEARANCE = 0.0005  # m, between the margin sphere and the auto marking circle
 DEFAULT_NORMAL: Vector3 = (0.0, 0.0, 1.0)
 MIN_MARKING_POINTS = 3  # fewer points cannot enclose a tumor
+VECTOR_LENGTH = 3  # x, y, z
 SCENARIO_SUFFIXES = ('.yaml', '.yml')
 # A normal is a direction: any length within these (shorter is the zero vector).
 MIN_NORMAL_LENGTH = 1e-12
@@ -65,22 +93,20 @@ MAX_NORMAL_COMPONENT = 1e6
 # (which may quote a YAML error) to this many; nothing huge is ever formatted.
 MAX_REPR_CHARS = 80
 MAX_PROBLEM_CHARS = 400
-MM_PER_M = 1e3
 # `name` becomes part of the bag directory name (bags/<name>-<UTC stamp>): a file-name-safe
-# word that is no path, no option and no hidden file.
+# word that is no path, no option and no hidden file. NAME_REGEX is the same rule anchored for
+# pydantic and JSON Schema, which search rather than match.
 NAME_PATTERN = re.compile(r'[A-Za-z0-9_][A-Za-z0-9_.-]*')
+NAME_REGEX = f'^{NAME_PATTERN.pattern}$'
 NAME_RULE = "letters, digits, '_', '.' and '-', not starting with '.' or '-'"
 # Unicode categories refused in every string (control, format, surrogate, private, unassigned).
 _REFUSED_CATEGORY_PREFIX = 'C'
 _DESCRIPTION_CONTROLS = frozenset('\n\t')  # a block-scalar description keeps its lines
-
-_TOP_LEVEL_FIELDS = {
-    'name', 'description', 'start', 'speed', 'duration', 'alpha', 'tumors', 'depth',
-}
-_TUMOR_FIELDS = {'name', 'center', 'margin', 'remove', 'marking'}
-_MARKING_FIELDS = {'points', 'count', 'clearance', 'normal', 'unsafe'}
-_UNSAFE_FIELDS = {'after', 'point'}
-_DEPTH_FIELDS = {'tumor', 'radius'}
+# The dialect pydantic's JSON Schema follows, named in the schema for editors.
+JSON_SCHEMA_DIALECT = 'https://json-schema.org/draft/2020-12/schema'
+# A JSON Schema keyword of this schema's own (validators and editors ignore unknown keywords):
+# the SI unit of a number, which the error messages quote.
+UNIT_KEYWORD = 'unit'
 
 _REPR = reprlib.Repr()
 _REPR.maxlevel = 2
@@ -88,7 +114,6 @@ _REPR.maxtuple = _REPR.maxlist = _REPR.maxset = _REPR.maxfrozenset = _REPR.maxde
 _REPR.maxdict = 3
 _REPR.maxstring = _REPR.maxother = MAX_REPR_CHARS
 _REPR.maxlong = 40
-
 
 def _short(value: Any) -> str:
     """
@@ -130,7 +155,7 @@ def _one_line(text: str, limit: int) -> str:
     return line if len(line) <= limit else line[:limit - 3] + '...'
 
 
-class ScenarioError(ValueError):
+class ScenarioError(EsdError, ValueError):
     """A scenario that cannot be used: names the file, the field and what is wrong (one line)."""
 
     def __init__(self, source: str, field: str, problem: str) -> None:
@@ -415,6 +440,506 @@ def _load_yaml(text: str, source: str) -> Any:
             loader.dispose()
 
 
+# ---------------------------------------------------------------- the schema (pydantic models)
+#
+# The models check one file's fields; their JSON Schema (scenario_json_schema) is what editors
+# see. A custom error (_refusal) carries its problem in our words and, when it is about a field
+# below the model that raised it, that field's path: pydantic gives a model validator no way to
+# name a sub-field itself.
+
+_REFUSAL = 'scenario_refusal'
+_RUN_BOUNDS = 'run_bounds'  # validation context key: also check what a new run may ask
+_UNKNOWN_FIELD_ERRORS = frozenset({'extra_forbidden', 'invalid_key'})
+_MAPPING_ERRORS = frozenset({'model_type', 'model_attributes_type', 'dict_type'})
+_COMPARISONS = {'greater_than': ('>', 'gt'), 'greater_than_equal': ('>=', 'ge'),
+                'less_than': ('<', 'lt'), 'less_than_equal': ('<=', 'le')}
+_LIST_ERRORS = frozenset({'list_type', 'too_short', 'too_long'})
+_ITEM_NOUNS = {'tumors': 'tumors', 'points': 'points', 'unsafe': 'unsafe points'}
+_PATTERN_RULES = {NAME_REGEX: f'{NAME_RULE} (it names the bag directory)'}
+
+
+def _refusal(problem: str, *field: str | int) -> PydanticCustomError:
+    """
+    Make the error a validator raises for a rule of the file.
+
+    :param problem: what is wrong, in the words of the one-line message.
+    :param field: the path of the field it is about, below the validated value (none: itself).
+    :return: the error, for ``raise``.
+    """
+    return PydanticCustomError(_REFUSAL, '{problem}', {'problem': problem, 'field': field})
+
+
+def _unit(unit: str) -> dict[str, Any]:
+    return {UNIT_KEYWORD: unit}
+
+
+def _refuse_controls(value: object, allowed: frozenset[str] = frozenset()) -> object:
+    """
+    Refuse control, format and unassigned characters in a string (before its other checks).
+
+    :param value: the raw value; not a string is left to the type check.
+    :param allowed: characters allowed all the same (a description keeps its lines).
+    :return: the value.
+    :raises PydanticCustomError: naming the first refused character.
+    """
+    if isinstance(value, str):
+        for char in value:
+            if (unicodedata.category(char).startswith(_REFUSED_CATEGORY_PREFIX)
+                    and char not in allowed):
+                raise _refusal(f'must not contain control characters, got {char!r} in '
+                               f'{_short(value)}')
+    return value
+
+
+def _refuse_description_controls(value: object) -> object:
+    return _refuse_controls(value, _DESCRIPTION_CONTROLS)
+
+
+def _not_blank(value: str) -> str:
+    if not value.strip():
+        raise _refusal('must not be empty')
+    return value
+
+
+def _direction(value: list[float]) -> list[float]:
+    """
+    Check a plane normal: a direction of any length, not the zero vector.
+
+    :param value: the three finite components.
+    :return: the value.
+    :raises PydanticCustomError: for a huge component or the zero vector.
+    """
+    if max(abs(component) for component in value) > MAX_NORMAL_COMPONENT:
+        raise _refusal(f'components must be within +-{MAX_NORMAL_COMPONENT:g} (a direction), '
+                       f'got {_short(value)}')
+    if math.hypot(*value) < MIN_NORMAL_LENGTH:
+        raise _refusal('must not be the zero vector')
+    return value
+
+
+def _three(what: str) -> BeforeValidator:
+    """
+    Check a vector's length before its components, as its whole value is wrong then.
+
+    :param what: the vector as the message names it.
+    :return: the validator.
+    """
+    def check(value: object) -> object:
+        if isinstance(value, list | tuple) and len(value) != VECTOR_LENGTH:
+            raise _refusal(f'must be {what}, got {_describe(value)}')
+        return value
+
+    return BeforeValidator(check)
+
+
+Coordinate = Annotated[StrictFloat, Field(
+    ge=-WORKSPACE_HALF_WIDTH_M, le=WORKSPACE_HALF_WIDTH_M, allow_inf_nan=False,
+    description='a coordinate in base_link (m), within the workspace',
+    json_schema_extra=_unit('m'),
+)]
+Point = Annotated[list[Coordinate], Field(
+    min_length=VECTOR_LENGTH, max_length=VECTOR_LENGTH,
+    description='a position [x, y, z] in base_link (m)',
+), _three('a list of 3 numbers [x, y, z] (m)')]
+Direction = Annotated[list[Annotated[StrictFloat, Field(allow_inf_nan=False)]], Field(
+    min_length=VECTOR_LENGTH, max_length=VECTOR_LENGTH,
+    description=f'a direction [x, y, z], any length, components within '
+    f'+-{MAX_NORMAL_COMPONENT:g}, not the zero vector',
+    json_schema_extra={
+        'items': {'type': 'number', 'minimum': -MAX_NORMAL_COMPONENT,
+                  'maximum': MAX_NORMAL_COMPONENT},
+        'not': {'const': [0, 0, 0]},
+    },
+), _three('a list of 3 numbers [x, y, z]'), AfterValidator(_direction)]
+ScenarioName = Annotated[StrictStr, BeforeValidator(_refuse_controls), Field(
+    max_length=MAX_NAME_LENGTH, pattern=NAME_REGEX,
+    description=f'{NAME_RULE}; names the bag directory (bags/<name>-<UTC stamp>)',
+    # The before-validator hides the pattern from pydantic's JSON Schema; state it again.
+    json_schema_extra={'pattern': NAME_REGEX},
+)]
+TumorName = Annotated[StrictStr, BeforeValidator(_refuse_controls), Field(
+    min_length=1, max_length=MAX_NAME_LENGTH,
+    description='unique among the tumors; no control characters',
+), AfterValidator(_not_blank)]
+Description = Annotated[StrictStr, BeforeValidator(_refuse_description_controls), Field(
+    max_length=MAX_DESCRIPTION_LENGTH,
+    description='free text; no control characters but newlines and tabs',
+)]
+
+
+class _FileModel(BaseModel):
+    """What every mapping of the file shares: no unknown fields, `key:` (null) means absent."""
+
+    model_config = ConfigDict(extra='forbid', frozen=True)
+
+    @model_validator(mode='before')
+    @classmethod
+    def _null_is_absent(cls, data: Any) -> Any:
+        # YAML `speed:` with no value is null: read as a missing field (refused when required,
+        # the default otherwise), as the hand-written checks always did.
+        if isinstance(data, dict):
+            return {key: value for key, value in data.items() if value is not None}
+        return data
+
+
+class UnsafeInsertionFile(_FileModel):
+    """A deliberately unsafe point inserted into the auto marking sequence."""
+
+    after: StrictInt = Field(
+        ge=0, le=MAX_MARKING_POINTS - 1,
+        description='inserted right after auto point `after` (0-based among the `count` auto '
+        'points, before any insertion, < count); several after one index keep file order',
+    )
+    point: Point
+
+
+class MarkingFile(_FileModel):
+    """The marking points of a removed tumor: explicit `points`, or `count` on a circle."""
+
+    model_config = ConfigDict(json_schema_extra={'oneOf': [
+        {'required': ['points'], 'properties': {'count': {'type': 'null'}},
+         'not': {'anyOf': [{'required': [key]} for key in ('clearance', 'normal', 'unsafe')]}},
+        {'required': ['count'], 'properties': {'points': {'type': 'null'}}},
+    ]})
+
+    points: list[Point] | None = Field(
+        default=None, min_length=MIN_MARKING_POINTS, max_length=MAX_MARKING_POINTS,
+        description='explicit marking points, in the order the path visits them',
+    )
+    count: StrictInt | None = Field(
+        default=None, ge=MIN_MARKING_POINTS, le=MAX_MARKING_POINTS,
+        description='this many points evenly on a circle of radius margin + clearance',
+    )
+    clearance: StrictFloat = Field(
+        default=DEFAULT_CLEARANCE, ge=0.0, le=WORKSPACE_HALF_WIDTH_M, allow_inf_nan=False,
+        description='between the margin sphere and the auto circle (m)',
+        json_schema_extra=_unit('m'),
+    )
+    normal: Direction = Field(
+        default=list(DEFAULT_NORMAL),
+        description='normal of the circle plane; auto point i at angle 2 pi i / count from +x '
+        'projected on the plane (+y when the normal is along x)',
+    )
+    unsafe: list[UnsafeInsertionFile] = Field(
+        default=[], max_length=MAX_MARKING_POINTS,
+        description='points inserted into the auto sequence (may lie inside a margin)',
+    )
+
+    @model_validator(mode='after')
+    def _one_kind(self) -> MarkingFile:
+        if (self.points is None) == (self.count is None):
+            raise _refusal('give exactly one of `points` (explicit list) or `count` (circle)')
+        if self.count is None:
+            extra = sorted({'clearance', 'normal', 'unsafe'} & self.model_fields_set)
+            if extra:
+                raise _refusal('only applies to an auto circle (`count`)', extra[0])
+            return self
+        for index, insertion in enumerate(self.unsafe):
+            if insertion.after >= self.count:
+                raise _refusal(f'must be in 0..{self.count - 1}, got {insertion.after}',
+                               'unsafe', index, 'after')
+        return self
+
+
+class TumorFile(_FileModel):
+    """A tumor: the tip keeps out of the sphere of radius `margin` around `center`."""
+
+    model_config = ConfigDict(json_schema_extra={
+        'if': {'required': ['remove'], 'properties': {'remove': {'const': True}}},
+        'then': {'required': ['marking'], 'properties': {'marking': {'type': 'object'}}},
+        'else': {'properties': {'marking': {'type': 'null'}}},
+    })
+
+    name: TumorName
+    center: Point = Field(description='the centre P_n in base_link (m)')
+    margin: StrictFloat = Field(
+        ge=MIN_MARGIN_M, le=WORKSPACE_HALF_WIDTH_M, allow_inf_nan=False,
+        description='r_n, the radius the tip keeps out of (m)', json_schema_extra=_unit('m'),
+    )
+    remove: StrictBool = Field(default=False, description='the planner cuts around it')
+    marking: MarkingFile | None = Field(
+        default=None, description='required when remove is true, only then',
+    )
+
+    @model_validator(mode='after')
+    def _marked_when_removed(self) -> TumorFile:
+        if self.remove and self.marking is None:
+            raise _refusal('required when remove is true (points or count)', 'marking')
+        if not self.remove and self.marking is not None:
+            raise _refusal('only a tumor with remove: true is cut around', 'marking')
+        return self
+
+
+class DepthFile(_FileModel):
+    """The depth shell: the tip keeps inside a sphere around a removed tumor."""
+
+    tumor: TumorName = Field(description='a tumor with remove: true')
+    radius: StrictFloat = Field(
+        gt=0.0, le=WORKSPACE_HALF_WIDTH_M, allow_inf_nan=False,
+        description="the outer radius R (m), > that tumor's margin", json_schema_extra=_unit('m'),
+    )
+
+
+class ScenarioFile(_FileModel):
+    """
+    An esd_ros scenario file (config/scenarios/*.yaml): tumors, marking points, start, speed.
+
+    Lengths in metres, times in seconds, in base_link. esd_ros also refuses, when it loads the
+    file, what the robot cannot do (tumors overlapping, points outside the operating box, loops
+    that enclose nothing, a path longer than an hour).
+    """
+
+    model_config = ConfigDict(title='esd_ros scenario')
+
+    name: ScenarioName
+    description: Description = ''
+    start: Point = Field(description='the initial tip position (m), outside every margin')
+    speed: StrictFloat = Field(
+        ge=MIN_SPEED_M_S, le=MAX_SPEED_M_S, allow_inf_nan=False,
+        description='the reference speed along the path (m/s)', json_schema_extra=_unit('m/s'),
+    )
+    duration: StrictFloat | None = Field(
+        default=None, gt=0.0, le=MAX_DURATION_S, allow_inf_nan=False,
+        description='the run length (s); default: the path time + 2 s',
+        json_schema_extra=_unit('s'),
+    )
+    alpha: StrictFloat | None = Field(
+        default=None, gt=0.0, allow_inf_nan=False,
+        description=f'the CBF gain (1/s); at most {ALPHA_LOOP_FRACTION:g} of the slowest '
+        'velocity-loop rate at the control rate (esd_ros.core.bounds.alpha_limit)',
+        json_schema_extra=_unit('1/s'),
+    )
+    tumors: list[TumorFile] = Field(
+        min_length=1, max_length=MAX_TUMORS,
+        description='one or more, margins apart (each is a row of the filter QP)',
+    )
+    depth: DepthFile | None = Field(default=None, description='an optional depth shell')
+
+    @field_validator('alpha')
+    @classmethod
+    def _within_the_loop_bound(cls, alpha: float | None, info: ValidationInfo) -> float | None:
+        run_bounds = info.context.get(_RUN_BOUNDS, True) if info.context else True
+        if alpha is not None and run_bounds:
+            # At the default rate; `esd sim --rate` checks its own.
+            reason = check_alpha(alpha)
+            if reason is not None:
+                raise _refusal(reason)
+        return alpha
+
+    @model_validator(mode='after')
+    def _consistent(self) -> ScenarioFile:
+        seen: set[str] = set()
+        for index, tumor in enumerate(self.tumors):
+            if tumor.name in seen:
+                raise _refusal(f'duplicate tumor name {_short(tumor.name)}',
+                               'tumors', index, 'name')
+            seen.add(tumor.name)
+        for index, tumor in enumerate(self.tumors):
+            distance = math.dist(self.start, tumor.center)
+            if distance < tumor.margin:
+                raise _refusal(
+                    f'{_format_point(self.start)} is inside the margin of tumor '
+                    f'{_short(tumor.name)} (tumors[{index}]): distance {distance:.6g} m < margin '
+                    f'{tumor.margin:.6g} m; the start must be safe', 'start')
+        if self.depth is not None:
+            by_name = {tumor.name: tumor for tumor in self.tumors}
+            name = self.depth.tumor
+            if name not in by_name:
+                raise _refusal(f'unknown tumor {_short(name)} (tumors: '
+                               f'{_one_line(", ".join(by_name), MAX_REPR_CHARS)})',
+                               'depth', 'tumor')
+            shelled = by_name[name]
+            if not shelled.remove:
+                raise _refusal(f'tumor {_short(name)} is not removed (remove: false)',
+                               'depth', 'tumor')
+            if self.depth.radius <= shelled.margin:
+                raise _refusal(f'must be > the margin of tumor {_short(name)} '
+                               f'({shelled.margin!r}), got {self.depth.radius!r}',
+                               'depth', 'radius')
+        return self
+
+
+@functools.cache
+def _json_schema() -> dict[str, Any]:
+    schema: dict[str, Any] = {'$schema': JSON_SCHEMA_DIALECT}
+    schema.update(ScenarioFile.model_json_schema())
+    return schema
+
+
+def scenario_json_schema() -> dict[str, Any]:
+    """
+    Give the JSON Schema of a scenario file (what `esd schema` prints).
+
+    It checks what one file can say on its own (types, required and unknown fields, ranges,
+    `points` or `count`); the rules between tumors and what the robot can reach need the loader.
+
+    :return: a fresh copy of the JSON Schema (draft 2020-12), as plain JSON data.
+    """
+    return copy.deepcopy(_json_schema())
+
+
+def _resolve(node: dict[str, Any], root: dict[str, Any]) -> dict[str, Any]:
+    """
+    Follow a ``$ref`` and see through an optional field's ``anyOf [X, null]``.
+
+    :param node: a JSON Schema node.
+    :param root: the whole schema (``$defs``).
+    :return: the node that says what the value must be, the outer keys (unit) kept.
+    """
+    while True:
+        if '$ref' in node:
+            name = node['$ref'].rsplit('/', 1)[-1]
+            node = {**root['$defs'][name], **{k: v for k, v in node.items() if k != '$ref'}}
+        elif 'anyOf' in node:
+            branches = [branch for branch in node['anyOf'] if branch.get('type') != 'null']
+            if len(branches) != 1:
+                return node
+            node = {**branches[0], **{k: v for k, v in node.items() if k != 'anyOf'}}
+        else:
+            return node
+
+
+def _schema_at(loc: Sequence[str | int]) -> dict[str, Any]:
+    """
+    Find the JSON Schema of the field at a pydantic error location.
+
+    :param loc: the location (field names and list indices).
+    :return: the field's schema, resolved; empty when the path leaves the schema.
+    """
+    root = _json_schema()
+    node = _resolve(root, root)
+    for part in loc:
+        child = (node.get('properties', {}).get(part) if isinstance(part, str)
+                 else node.get('items'))
+        if not isinstance(child, dict):
+            return {}
+        node = _resolve(child, root)
+    return node
+
+
+def _field_path(loc: Sequence[str | int], *, key: bool = False) -> str:
+    """
+    Name a field the way the messages do: ``tumors[1].margin``.
+
+    :param loc: the location (field names and list indices).
+    :param key: the last element is a mapping key (an unknown field), whatever its type.
+    :return: the path; ``<document>`` for the whole file.
+    """
+    path = ''
+    for number, part in enumerate(loc):
+        if isinstance(part, int) and not (key and number == len(loc) - 1):
+            path += f'[{part}]'
+        else:
+            name = _key_name(part)
+            path += f'.{name}' if path else name
+    return path or '<document>'
+
+
+def _range_problem(error: ErrorDetails, node: dict[str, Any]) -> str:
+    value = error['input']
+    unit = f' {node[UNIT_KEYWORD]}' if UNIT_KEYWORD in node else ''
+    low, high = node.get('minimum'), node.get('maximum')
+    if node.get('type') == 'integer' and low is not None and high is not None:
+        return f'must be in {low}..{high}, got {_short(value)}'
+    if low is not None and high is not None and low == -high:
+        return f'must be within +-{high:g}{unit}, got {_short(value)}'
+    operator, key = _COMPARISONS[error['type']]
+    bound = (error.get('ctx') or {})[key]
+    return f'must be {operator} {bound:g}{unit}, got {_short(value)}'
+
+
+def _list_problem(error: ErrorDetails, node: dict[str, Any]) -> str:
+    value, kind = error['input'], error['type']
+    items = node.get('items', {})
+    if node.get('minItems') == node.get('maxItems') == VECTOR_LENGTH:
+        unit = f' ({items[UNIT_KEYWORD]})' if UNIT_KEYWORD in items else ''
+        return f'must be a list of 3 numbers [x, y, z]{unit}, got {_describe(value)}'
+    names = [part for part in error['loc'] if isinstance(part, str)]
+    noun = _ITEM_NOUNS.get(names[-1] if names else '', 'items')
+    if kind == 'too_short':
+        minimum = (error.get('ctx') or {}).get('min_length', 1)
+        wanted = f'a non-empty list of {noun}' if minimum == 1 else (
+            f'a list of at least {minimum} {noun}')
+        return f'must be {wanted}, got {_describe(value)}'
+    if kind == 'too_long':
+        length = len(value) if isinstance(value, Sequence) else '?'
+        return f'at most {(error.get("ctx") or {}).get("max_length")} {noun}, got {length}'
+    return f'must be a list of {noun}, got {_describe(value)}'
+
+
+def _problem(error: ErrorDetails) -> str:
+    """
+    Say what one pydantic error means, in the words of the one-line messages.
+
+    :param error: the error (type, location, input, context).
+    :return: the problem; quoted values are cut to MAX_REPR_CHARS.
+    """
+    kind, value = error['type'], error['input']
+    loc = tuple(error['loc'])
+    if kind == 'missing':
+        return 'required field is missing'
+    if kind in _UNKNOWN_FIELD_ERRORS:
+        allowed = ', '.join(sorted(_schema_at(loc[:-1]).get('properties', {})))
+        return f'unknown field (allowed: {allowed})'
+    if kind in _MAPPING_ERRORS:
+        return f'must be a mapping, got {_describe(value)}'
+    if kind == 'float_type':
+        if isinstance(value, int) and not isinstance(value, bool):  # beyond the float range
+            return f'must be finite, got {_describe(value)}'
+        return f'must be a number, got {_describe(value)}'
+    if kind == 'finite_number':
+        return f'must be finite, got {_short(value)}'
+    if kind == 'int_type':
+        return f'must be an integer, got {_describe(value)}'
+    if kind == 'bool_type':
+        return f'must be true or false, got {_describe(value)}'
+    if kind == 'string_type':
+        return f'must be a string, got {_describe(value)}'
+    # A string's length bound reads as a list's (too_short, too_long) once a before-validator
+    # wraps the string schema.
+    if kind == 'string_too_short' or (kind == 'too_short' and isinstance(value, str)):
+        return 'must not be empty'
+    if kind == 'string_too_long' or (kind == 'too_long' and isinstance(value, str)):
+        maximum = (error.get('ctx') or {}).get('max_length')
+        return f'at most {maximum} characters, got {len(value)}'
+    if kind == 'string_pattern_mismatch':
+        pattern = (error.get('ctx') or {}).get('pattern', '')
+        return f'must be {_PATTERN_RULES.get(pattern, f"like {pattern}")}, got {_short(value)}'
+    if kind in _COMPARISONS:
+        return _range_problem(error, _schema_at(loc))
+    if kind in _LIST_ERRORS:
+        return _list_problem(error, _schema_at(loc))
+    return error['msg']
+
+
+def _scenario_error(err: ValidationError, source: str) -> ScenarioError:
+    """
+    Turn pydantic's errors into the one-line ScenarioError: the first, and how many more.
+
+    An unknown field comes first: a misspelt key is also why its field reads as missing.
+
+    :param err: the validation error.
+    :param source: where the data came from.
+    :return: the ScenarioError naming the source, the field and the problem.
+    """
+    errors = sorted(err.errors(include_url=False),
+                    key=lambda error: error['type'] not in _UNKNOWN_FIELD_ERRORS)
+    first = errors[0]
+    loc: tuple[str | int, ...] = tuple(first['loc'])
+    if first['type'] == _REFUSAL:
+        context = first.get('ctx') or {}
+        loc += tuple(context.get('field', ()))
+        problem = str(context.get('problem', first['msg']))
+    else:
+        problem = _problem(first)
+    suffix = f' (+{len(errors) - 1} more)' if len(errors) > 1 else ''
+    return ScenarioError(
+        source,
+        _field_path(loc, key=first['type'] in _UNKNOWN_FIELD_ERRORS),
+        _one_line(problem, MAX_PROBLEM_CHARS - len(suffix)) + suffix,
+    )
+
+
 def resolve_scenario_path(name_or_path: str | Path) -> Path:
     """
     Turn a bundled scenario name (``scenario3``) or a file path into a path.
@@ -501,77 +1026,55 @@ def scenario_from_dict(data: Any, *, source: str = '<memory>',
     """
     Validate already-parsed scenario data against the schema and the bounds.
 
-    This is the schema layer: types, names, and every number within esd_ros.core.bounds. What
-    the robot can do (reach, tumors apart, loops) is :func:`check_feasible`.
+    This is the schema layer (:class:`ScenarioFile`): types, names, every number within
+    esd_ros.core.bounds and the rules between the file's fields. What the robot can do (reach,
+    tumors apart, loops) is :func:`check_feasible`.
 
     :param data: the mapping read from YAML.
     :param source: where it came from, for error messages.
     :param run_bounds: also check what a new run may ask (alpha within the velocity loop's
         bound); False for a scenario recorded in a bag.
     :return: the validated scenario.
-    :raises ScenarioError: on a schema violation.
+    :raises ScenarioError: on a schema violation: the first one, with how many more.
     """
-    check = _Checker(source)
-    top = check.mapping(data, '<document>', _TOP_LEVEL_FIELDS)
-    name = check.scenario_name(check.required(top, 'name', '<document>'))
-    description = ''
-    if 'description' in top and top['description'] is not None:
-        description = check.text(top['description'], 'description',
-                                 max_length=MAX_DESCRIPTION_LENGTH, allow_empty=True,
-                                 allowed_controls=_DESCRIPTION_CONTROLS)
-    start = check.point(check.required(top, 'start', '<document>'), 'start')
-    speed = check.in_range(check.required(top, 'speed', '<document>'), 'speed',
-                           MIN_SPEED_M_S, MAX_SPEED_M_S, 'm/s')
-    duration = None
-    if top.get('duration') is not None:
-        duration = check.in_range(top['duration'], 'duration', 0.0, MAX_DURATION_S, 's',
-                                  low_inclusive=False)
-    alpha = None
-    if top.get('alpha') is not None:
-        alpha = check.positive(top['alpha'], 'alpha')
-        # At the default rate; `esd sim --rate` checks its own.
-        reason = check_alpha(alpha) if run_bounds else None
-        if reason is not None:
-            check.fail('alpha', reason)
-
-    raw_tumors = check.required(top, 'tumors', '<document>')
-    if not isinstance(raw_tumors, list) or not raw_tumors:
-        check.fail('tumors', f'must be a non-empty list of tumors, got {_describe(raw_tumors)}')
-    if len(raw_tumors) > MAX_TUMORS:
-        check.fail('tumors', f'at most {MAX_TUMORS} tumors (each is a row of the filter QP), '
-                   f'got {len(raw_tumors)}')
-    tumors = tuple(check.tumor(raw, f'tumors[{index}]') for index, raw in enumerate(raw_tumors))
-    seen: set[str] = set()
-    for index, tumor in enumerate(tumors):
-        if tumor.name in seen:
-            check.fail(f'tumors[{index}].name', f'duplicate tumor name {_short(tumor.name)}')
-        seen.add(tumor.name)
-
-    for index, tumor in enumerate(tumors):
-        distance = math.dist(start, tumor.center)
-        if distance < tumor.margin:
-            check.fail(
-                'start',
-                f'{_format_point(start)} is inside the margin of tumor {_short(tumor.name)} '
-                f'(tumors[{index}]): distance {distance:.6g} m < margin {tumor.margin:.6g} m; '
-                'the start must be safe',
-            )
-
-    depth = None
-    if top.get('depth') is not None:
-        depth = check.depth(top['depth'], tumors)
-
+    try:
+        model = ScenarioFile.model_validate(data, context={_RUN_BOUNDS: run_bounds})
+    except ValidationError as err:
+        raise _scenario_error(err, source) from err
     return Scenario(
-        name=name,
-        description=description,
-        start=start,
-        speed=speed,
-        duration=duration,
-        alpha=alpha,
-        tumors=tumors,
-        depth=depth,
+        name=model.name,
+        description=model.description,
+        start=_vector(model.start),
+        speed=float(model.speed),
+        duration=None if model.duration is None else float(model.duration),
+        alpha=None if model.alpha is None else float(model.alpha),
+        tumors=tuple(_tumor(tumor) for tumor in model.tumors),
+        depth=None if model.depth is None else DepthShell(tumor=model.depth.tumor,
+                                                          radius=float(model.depth.radius)),
         source=source,
     )
+
+
+def _vector(values: Sequence[float]) -> Vector3:
+    x, y, z = (float(value) for value in values)
+    return (x, y, z)
+
+
+def _tumor(tumor: TumorFile) -> Tumor:
+    marking = None
+    spec = tumor.marking
+    if spec is not None and spec.points is not None:
+        marking = MarkingSpec(points=tuple(_vector(point) for point in spec.points))
+    elif spec is not None:
+        marking = MarkingSpec(
+            count=spec.count,
+            clearance=float(spec.clearance),
+            normal=_vector(spec.normal),
+            unsafe=tuple(UnsafeInsertion(after=item.after, point=_vector(item.point))
+                         for item in spec.unsafe),
+        )
+    return Tumor(name=tumor.name, center=_vector(tumor.center), margin=float(tumor.margin),
+                 remove=tumor.remove, marking=marking)
 
 
 def check_feasible(scenario: Scenario) -> Scenario:
@@ -665,203 +1168,13 @@ def _describe(value: Any) -> str:
 
 
 class _Checker:
-    """Field validators that raise ScenarioError with the file and the field path."""
+    """What the robot can do, checked on a valid scenario; refusals name the field."""
 
     def __init__(self, source: str) -> None:
         self.source = source
 
     def fail(self, field: str, problem: str) -> NoReturn:
         raise ScenarioError(self.source, field, problem)
-
-    def mapping(self, value: Any, field: str, allowed: set[str]) -> Mapping[str, Any]:
-        if not isinstance(value, Mapping):
-            self.fail(field, f'must be a mapping, got {_describe(value)}')
-        unknown = sorted(_key_name(key) for key in value if key not in allowed)
-        if unknown:
-            self.fail(
-                f'{field}.{unknown[0]}' if field != '<document>' else unknown[0],
-                f'unknown field (allowed: {", ".join(sorted(allowed))})',
-            )
-        return value
-
-    def required(self, mapping: Mapping[str, Any], key: str, parent: str) -> Any:
-        field = key if parent == '<document>' else f'{parent}.{key}'
-        if key not in mapping or mapping[key] is None:
-            self.fail(field, 'required field is missing')
-        return mapping[key]
-
-    def text(self, value: Any, field: str, *, max_length: int, allow_empty: bool = False,
-             allowed_controls: frozenset[str] = frozenset()) -> str:
-        if not isinstance(value, str):
-            self.fail(field, f'must be a string, got {_describe(value)}')
-        if not allow_empty and not value.strip():
-            self.fail(field, 'must not be empty')
-        if len(value) > max_length:
-            self.fail(field, f'at most {max_length} characters, got {len(value)}')
-        for char in value:
-            if (unicodedata.category(char).startswith(_REFUSED_CATEGORY_PREFIX)
-                    and char not in allowed_controls):
-                self.fail(field, f'must not contain control characters, got {char!r} in '
-                          f'{_short(value)}')
-        return value
-
-    def scenario_name(self, value: Any) -> str:
-        name = self.text(value, 'name', max_length=MAX_NAME_LENGTH)
-        if not NAME_PATTERN.fullmatch(name):
-            self.fail('name', f'must be {NAME_RULE} (it names the bag directory), got '
-                      f'{_short(name)}')
-        return name
-
-    def number(self, value: Any, field: str) -> float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            self.fail(field, f'must be a number, got {_describe(value)}')
-        try:
-            finite = math.isfinite(value)
-        except OverflowError:  # an integer too large for a float
-            finite = False
-        if not finite:
-            self.fail(field, f'must be finite, got {_short(value)}')
-        return float(value)
-
-    def positive(self, value: Any, field: str) -> float:
-        number = self.number(value, field)
-        if number <= 0.0:
-            self.fail(field, f'must be > 0, got {number!r}')
-        return number
-
-    def in_range(self, value: Any, field: str, low: float, high: float, unit: str, *,
-                 low_inclusive: bool = True) -> float:
-        number = self.positive(value, field) if low >= 0.0 else self.number(value, field)
-        if number < low or (number == low and not low_inclusive):
-            self.fail(field, f'must be {">=" if low_inclusive else ">"} {low:g} {unit}, got '
-                      f'{number!r}')
-        if number > high:
-            self.fail(field, f'must be <= {high:g} {unit}, got {number!r}')
-        return number
-
-    def integer(self, value: Any, field: str) -> int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            self.fail(field, f'must be an integer, got {_describe(value)}')
-        return value
-
-    def vector3(self, value: Any, field: str) -> Vector3:
-        if not isinstance(value, Sequence) or isinstance(value, str) or len(value) != 3:
-            self.fail(field, f'must be a list of 3 numbers [x, y, z] (m), got {_describe(value)}')
-        x, y, z = (self.number(item, f'{field}[{axis}]') for axis, item in enumerate(value))
-        return (x, y, z)
-
-    def point(self, value: Any, field: str) -> Vector3:
-        point = self.vector3(value, field)
-        for axis, coordinate in enumerate(point):
-            if abs(coordinate) > WORKSPACE_HALF_WIDTH_M:
-                self.fail(f'{field}[{axis}]', f'must be within +-{WORKSPACE_HALF_WIDTH_M:g} m '
-                          f'(the workspace), got {coordinate!r}')
-        return point
-
-    def tumor(self, value: Any, field: str) -> Tumor:
-        raw = self.mapping(value, field, _TUMOR_FIELDS)
-        name = self.text(self.required(raw, 'name', field), f'{field}.name',
-                         max_length=MAX_NAME_LENGTH)
-        center = self.point(self.required(raw, 'center', field), f'{field}.center')
-        margin = self.in_range(self.required(raw, 'margin', field), f'{field}.margin',
-                               MIN_MARGIN_M, WORKSPACE_HALF_WIDTH_M, 'm')
-        remove = raw.get('remove', False)
-        if not isinstance(remove, bool):
-            self.fail(f'{field}.remove', f'must be true or false, got {_describe(remove)}')
-        marking = None
-        if raw.get('marking') is not None:
-            marking = self.marking(raw['marking'], f'{field}.marking')
-        if remove and marking is None:
-            self.fail(f'{field}.marking', 'required when remove is true (points or count)')
-        if not remove and marking is not None:
-            self.fail(f'{field}.marking', 'only a tumor with remove: true is cut around')
-        return Tumor(name=name, center=center, margin=margin, remove=remove, marking=marking)
-
-    def point_list(self, value: Any, field: str, minimum: int) -> list[Any]:
-        if not isinstance(value, list) or len(value) < minimum:
-            self.fail(field, f'must be a list of at least {minimum} points, got '
-                      f'{_describe(value)}')
-        if len(value) > MAX_MARKING_POINTS:
-            self.fail(field, f'at most {MAX_MARKING_POINTS} points, got {len(value)}')
-        return value
-
-    def marking(self, value: Any, field: str) -> MarkingSpec:
-        raw = self.mapping(value, field, _MARKING_FIELDS)
-        has_points = raw.get('points') is not None
-        has_count = raw.get('count') is not None
-        if has_points == has_count:
-            self.fail(field, 'give exactly one of `points` (explicit list) or `count` (circle)')
-        if has_points:
-            extra = sorted(key for key in ('clearance', 'normal', 'unsafe') if key in raw)
-            if extra:
-                self.fail(f'{field}.{extra[0]}', 'only applies to an auto circle (`count`)')
-            points_raw = self.point_list(raw['points'], f'{field}.points', MIN_MARKING_POINTS)
-            points = tuple(
-                self.point(point, f'{field}.points[{index}]')
-                for index, point in enumerate(points_raw)
-            )
-            return MarkingSpec(points=points)
-        count = self.integer(raw['count'], f'{field}.count')
-        if not MIN_MARKING_POINTS <= count <= MAX_MARKING_POINTS:
-            self.fail(f'{field}.count', f'must be in {MIN_MARKING_POINTS}..{MAX_MARKING_POINTS}, '
-                      f'got {_short(count)}')
-        clearance = DEFAULT_CLEARANCE
-        if raw.get('clearance') is not None:
-            clearance = self.number(raw['clearance'], f'{field}.clearance')
-            if clearance < 0.0:
-                self.fail(f'{field}.clearance', f'must be >= 0, got {clearance!r}')
-            if clearance > WORKSPACE_HALF_WIDTH_M:
-                self.fail(f'{field}.clearance',
-                          f'must be <= {WORKSPACE_HALF_WIDTH_M:g} m, got {clearance!r}')
-        normal = DEFAULT_NORMAL
-        if raw.get('normal') is not None:
-            normal = self.vector3(raw['normal'], f'{field}.normal')
-            if max(abs(component) for component in normal) > MAX_NORMAL_COMPONENT:
-                self.fail(f'{field}.normal', f'components must be within '
-                          f'+-{MAX_NORMAL_COMPONENT:g} (a direction), got {_short(list(normal))}')
-            if math.hypot(*normal) < MIN_NORMAL_LENGTH:
-                self.fail(f'{field}.normal', 'must not be the zero vector')
-        unsafe: list[UnsafeInsertion] = []
-        unsafe_raw = raw.get('unsafe')
-        if unsafe_raw is not None:
-            if not isinstance(unsafe_raw, list):
-                self.fail(f'{field}.unsafe', f'must be a list, got {_describe(unsafe_raw)}')
-            self.point_list(unsafe_raw, f'{field}.unsafe', 0)
-            for index, item in enumerate(unsafe_raw):
-                item_field = f'{field}.unsafe[{index}]'
-                entry = self.mapping(item, item_field, _UNSAFE_FIELDS)
-                after = self.integer(
-                    self.required(entry, 'after', item_field), f'{item_field}.after'
-                )
-                if not 0 <= after < count:
-                    self.fail(f'{item_field}.after',
-                              f'must be in 0..{count - 1}, got {_short(after)}')
-                point = self.point(
-                    self.required(entry, 'point', item_field), f'{item_field}.point'
-                )
-                unsafe.append(UnsafeInsertion(after=after, point=point))
-        return MarkingSpec(count=count, clearance=clearance, normal=normal, unsafe=tuple(unsafe))
-
-    def depth(self, value: Any, tumors: tuple[Tumor, ...]) -> DepthShell:
-        raw = self.mapping(value, 'depth', _DEPTH_FIELDS)
-        tumor_name = self.text(self.required(raw, 'tumor', 'depth'), 'depth.tumor',
-                               max_length=MAX_NAME_LENGTH)
-        radius = self.in_range(self.required(raw, 'radius', 'depth'), 'depth.radius',
-                               0.0, WORKSPACE_HALF_WIDTH_M, 'm', low_inclusive=False)
-        by_name = {tumor.name: tumor for tumor in tumors}
-        if tumor_name not in by_name:
-            self.fail('depth.tumor', f'unknown tumor {_short(tumor_name)} (tumors: '
-                      f'{_one_line(", ".join(by_name), MAX_REPR_CHARS)})')
-        tumor = by_name[tumor_name]
-        if not tumor.remove:
-            self.fail('depth.tumor', f'tumor {_short(tumor_name)} is not removed (remove: false)')
-        if radius <= tumor.margin:
-            self.fail(
-                'depth.radius',
-                f'must be > the margin of tumor {_short(tumor_name)} ({tumor.margin!r}), got '
-                f'{radius!r}',
-            )
-        return DepthShell(tumor=tumor_name, radius=radius)
 
     # ------------------------------------------------------------ what the robot can do
 

@@ -1,9 +1,9 @@
 """
-The closed loop in pure numpy, step by step, calling exactly what the nodes call.
+The closed loop in pure numpy, step by step, calling the stage objects the nodes call.
 
-Per tick k, in the node graph's order: the plant's state at t_k -> planner (desired velocity) ->
-safety filter (safe set, activation, QP) -> velocity controller (effort, joint limiter) -> plant
-step to k+1 (with the joint limits, esd_ros/core/limits.py).
+Per tick k, in the node graph's order (esd_ros/core/stages.py): the plant's state at t_k ->
+planner (desired velocity) -> safety filter (safe set, activation, QP) -> velocity controller
+(effort, joint limiter) -> plant step to k+1 (with the joint limits, esd_ros/core/limits.py).
 The node graph and this loop produce the same floats (the tests compare them).
 """
 
@@ -14,21 +14,28 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from esd_ros.core.cbf_filter import DEFAULT_SOLVER, CbfSafetyFilter, FilterStatus, SolverKind
-from esd_ros.core.controller import DEFAULT_KD, VelocityController
+from esd_ros.contract.units import NS_PER_S
+from esd_ros.core.cbf_filter import DEFAULT_SOLVER, FilterStatus, SolverKind
+from esd_ros.core.controller import DEFAULT_KD
 from esd_ros.core.defaults import (
     DEFAULT_ALPHA,
     DEFAULT_CHECK_TOLERANCE,
     DEFAULT_RATE_HZ,
     DEFAULT_VELOCITY_SCALE,
 )
-from esd_ros.core.disturbance import Disturbance, DisturbanceSpec
-from esd_ros.core.limits import JointLimitedRobot, guard_effort
-from esd_ros.core.planner import DEFAULT_KP, CutPlanner
-from esd_ros.core.plant import EndoscopePlant
-from esd_ros.core.safe_set import ConstraintActivation, SafeSet
+from esd_ros.core.disturbance import DisturbanceSpec
+from esd_ros.core.limits import JointLimitedRobot
+from esd_ros.core.planner import DEFAULT_KP
 from esd_ros.core.scenario import Scenario
-from esd_ros.core.timebase import period_ns, seconds, tick_count
+from esd_ros.core.stages import (
+    ClosedLoop,
+    ControllerStage,
+    ControlTick,
+    PlannerStage,
+    PlantStage,
+    SafetyStage,
+)
+from esd_ros.core.timebase import period_ns, tick_count
 
 # The 3-vectors simulate() records per tick, in its recording order.
 _VECTOR_COLUMNS = ('q', 'qd', 'x', 'xd_meas', 'ref', 'desired', 'safe', 'effort')
@@ -69,7 +76,7 @@ class SimTrajectory:
     @property
     def times(self) -> np.ndarray:
         """:return: tick times (s)."""
-        return self.time_ns / 1e9
+        return self.time_ns / NS_PER_S
 
 
 def effective_alpha(scenario: Scenario, alpha: float | None) -> float:
@@ -85,6 +92,31 @@ def effective_alpha(scenario: Scenario, alpha: float | None) -> float:
     return scenario.alpha if scenario.alpha is not None else DEFAULT_ALPHA
 
 
+def closed_loop(scenario: Scenario, config: SimConfig | None = None) -> ClosedLoop:
+    """
+    Build the stages of a scenario's closed loop, as the nodes build theirs.
+
+    :param scenario: the validated scenario.
+    :param config: rates, gains and overrides.
+    :return: the loop at the scenario's start, path time 0 at the plant's first state.
+    """
+    config = config or SimConfig()
+    robot = JointLimitedRobot()  # the plant's hard stops, velocity and effort limits
+    safety = SafetyStage.from_scenario(
+        scenario,
+        alpha=effective_alpha(scenario, config.alpha),
+        velocity_scale=config.velocity_scale,
+        check_tolerance=config.check_tolerance,
+        solver=config.solver,
+        issf_epsilon=config.issf_epsilon,
+        disturbance_margin=config.disturbance_margin,
+    )
+    plant = PlantStage.at_start(scenario, period_ns(config.rate_hz), config.disturbance, robot)
+    control = ControlTick(PlannerStage(scenario, kp=config.kp), safety,
+                          ControllerStage(robot, config.kd), plant.plant.time_ns)
+    return ClosedLoop(control, plant)
+
+
 def simulate(scenario: Scenario, config: SimConfig | None = None) -> SimTrajectory:
     """
     Run the closed loop of a scenario.
@@ -94,29 +126,10 @@ def simulate(scenario: Scenario, config: SimConfig | None = None) -> SimTrajecto
     :return: the trajectory, one row per plant tick.
     """
     config = config or SimConfig()
-    robot = JointLimitedRobot()  # the plant's hard stops, velocity and effort limits
-    planner = CutPlanner(scenario, kp=config.kp)
-    safe_set = SafeSet.from_scenario(scenario)
-    activation = ConstraintActivation(safe_set)
-    cbf = CbfSafetyFilter(
-        safe_set.size,
-        alpha=effective_alpha(scenario, config.alpha),
-        velocity_scale=config.velocity_scale,
-        check_tolerance=config.check_tolerance,
-        solver=config.solver,
-        issf_epsilon=config.issf_epsilon,
-        disturbance_margin=config.disturbance_margin,
-    )
-    controller = VelocityController(robot, config.kd)
-    tick_period_ns = period_ns(config.rate_hz)
-    disturbance = None
-    if config.disturbance is not None and not config.disturbance.is_zero:
-        disturbance = Disturbance(config.disturbance, seconds(tick_period_ns))
-    plant = EndoscopePlant.at_tip_position(
-        scenario.start, tick_period_ns, robot, disturbance=disturbance
-    )
-    run_s = config.duration if config.duration is not None else planner.duration
-    final_tick = tick_count(run_s, tick_period_ns)
+    loop = closed_loop(scenario, config)
+    safe_set = loop.control.safety.safe_set
+    run_s = config.duration if config.duration is not None else loop.control.planner.duration
+    final_tick = tick_count(run_s, loop.plant.plant.period_ns)
 
     rows = final_tick + 1
     # Recorded as flat Python floats, one array conversion at the end: ~0.1 us per vector per
@@ -125,26 +138,14 @@ def simulate(scenario: Scenario, config: SimConfig | None = None) -> SimTrajecto
     barrier_rows: list[float] = []
     time_ns: list[int] = []
     statuses: list[int] = []
-    start_ns = plant.time_ns
-    limits = robot.limits
+    run_tick = loop.tick
     for tick in range(rows):
-        state = plant.state
-        position = state.tip_position
-        reference, _, desired = planner.desired_velocity(
-            seconds(state.time_ns - start_ns), position
-        )
-        values, gradients = safe_set.evaluate(position)
-        result = cbf.filter(desired, values, gradients, activation.update(values))
-        effort, _ = guard_effort(
-            state.joint_positions, state.joint_velocities,
-            controller.effort(state.joint_positions, state.joint_velocities,
-                              result.safe_velocity),
-            limits,
-        )
+        # The final tick's command is computed (and recorded) but not applied.
+        state, (reference, desired, result, values, effort) = run_tick(step=tick < final_tick)
         time_ns.append(state.time_ns)
         vectors += state.joint_positions.tolist()
         vectors += state.joint_velocities.tolist()
-        vectors += position.tolist()
+        vectors += state.tip_position.tolist()
         vectors += state.tip_velocity.tolist()
         vectors += reference.tolist()
         vectors += desired.tolist()
@@ -152,8 +153,6 @@ def simulate(scenario: Scenario, config: SimConfig | None = None) -> SimTrajecto
         vectors += effort.tolist()
         barrier_rows += values.tolist()
         statuses.append(int(result.status))
-        if tick < final_tick:
-            plant.step(effort)
     table = np.array(vectors, dtype=np.float64).reshape(rows, len(_VECTOR_COLUMNS), 3)
     columns = {name: np.ascontiguousarray(table[:, index])
                for index, name in enumerate(_VECTOR_COLUMNS)}

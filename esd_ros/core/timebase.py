@@ -7,7 +7,8 @@ node graph compute bitwise-identical trajectories (floats never accumulate a dri
 
 from __future__ import annotations
 
-NANOSECONDS_PER_SECOND = 1_000_000_000
+from esd_ros.contract.units import NS_PER_S
+
 # A rate whose period is not a whole number of ns (to this relative error) would drift.
 _PERIOD_RELATIVE_TOLERANCE = 1e-6
 
@@ -22,9 +23,9 @@ def period_ns(rate_hz: float) -> int:
     """
     if not rate_hz > 0.0:
         raise ValueError(f'rate must be > 0 Hz, got {rate_hz!r}')
-    period = round(NANOSECONDS_PER_SECOND / rate_hz)
-    mismatch = abs(period * rate_hz - NANOSECONDS_PER_SECOND)
-    if period <= 0 or mismatch > _PERIOD_RELATIVE_TOLERANCE * NANOSECONDS_PER_SECOND:
+    period = round(NS_PER_S / rate_hz)
+    mismatch = abs(period * rate_hz - NS_PER_S)
+    if period <= 0 or mismatch > _PERIOD_RELATIVE_TOLERANCE * NS_PER_S:
         raise ValueError(f'rate {rate_hz!r} Hz does not give a whole-nanosecond period')
     return period
 
@@ -36,7 +37,7 @@ def seconds(stamp_ns: int) -> float:
     :param stamp_ns: a time in integer nanoseconds.
     :return: the same time in seconds (the one conversion everything uses).
     """
-    return stamp_ns / NANOSECONDS_PER_SECOND
+    return stamp_ns / NS_PER_S
 
 
 def tick_count(duration_s: float, tick_period_ns: int) -> int:
@@ -47,4 +48,4 @@ def tick_count(duration_s: float, tick_period_ns: int) -> int:
     :param tick_period_ns: plant period (ns).
     :return: the number of plant steps that cover the duration (the last state is at >= duration).
     """
-    return max(1, -(-round(duration_s * NANOSECONDS_PER_SECOND) // tick_period_ns))
+    return max(1, -(-round(duration_s * NS_PER_S) // tick_period_ns))

@@ -13,10 +13,10 @@ from dataclasses import dataclass
 import enum
 from typing import Any
 
+from esd_ros.contract.units import NS_PER_S
 from esd_ros.core.bounds import MAX_FUTURE_SKEW_S
-from esd_ros.core.timebase import NANOSECONDS_PER_SECOND
 
-MAX_FUTURE_SKEW_NS = round(MAX_FUTURE_SKEW_S * NANOSECONDS_PER_SECOND)
+MAX_FUTURE_SKEW_NS = round(MAX_FUTURE_SKEW_S * NS_PER_S)
 
 
 class InputState(enum.Enum):

@@ -31,7 +31,7 @@ leaves, by any path, is killed and reaped.
 from __future__ import annotations
 
 import collections
-from collections.abc import Collection, Sequence
+from collections.abc import Collection, Mapping, Sequence
 import contextlib
 import ctypes
 import ctypes.util
@@ -47,12 +47,23 @@ import subprocess
 import sys
 import threading
 import time
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, Any, TextIO
 
 import numpy as np
 
+from esd_ros.contract.errors import EsdError
 from esd_ros.contract.modes import RunMode
-from esd_ros.contract.registry import NODE_NAMES, NODES, RunParameter
+from esd_ros.contract.registry import (
+    LOOP_CHAIN,
+    NODE_NAMES,
+    NODES,
+    TICK_OUTPUTS,
+    Endpoints,
+    RunParameter,
+    missing_links,
+    node_spec,
+)
+from esd_ros.contract.registry import expected_endpoints as registry_endpoints
 from esd_ros.contract.topics import (
     CLOCK,
     CONTRACT_NODES,
@@ -64,15 +75,17 @@ from esd_ros.contract.topics import (
     JOINT_COMMAND,
     JOINT_STATES,
     PLANNER,
-    RECORDED_TOPICS,
     RECORDER,
     SAFE_TWIST,
-    SAFETY_FILTER,
     TOPICS,
     VELOCITY_CONTROLLER,
 )
+from esd_ros.contract.units import NS_PER_S
 from esd_ros.core.defaults import DEFAULT_INPUT_TIMEOUT_S, DEFAULT_LIVENESS_TIMEOUT_S
 from esd_ros.ros.qos import message_class
+
+if TYPE_CHECKING:  # rclpy is imported where a probe is made, not with this module
+    from rclpy.publisher import Publisher
 
 # Start order: the recorder first so it hears everything, the plant last because it drives the
 # loop (its autostart then waits for its own view of the connected graph).
@@ -101,10 +114,9 @@ DEFAULT_FLUSH_PERIOD_S = 0.25    # s, the recorder's default `flush_period` (con
 LOCKSTEP_KICK_AFTER_S = 2.0      # s of wall time at tick 0 before the probe kicks the loop
 LOCKSTEP_MAX_KICKS = 3
 LOG_TAIL_LINES = 20
-NS_PER_S = 1_000_000_000
 PR_SET_PDEATHSIG = 1             # linux/prctl.h
 
-# Liveness. A node whose output is older than the input timeout (0.05 s, ros/nodes/common.py)
+# Liveness. A node whose output is older than the input timeout (0.05 s, core/defaults.py)
 # already puts the nodes downstream on their fail-safe output (the brake), so short stalls are
 # absorbed there; the launcher steps in when a node is plainly not running any more. 0.25 s is 250
 # periods of the 1 kHz plant and 5 input timeouts: twice the longest gap of a healthy run on an
@@ -129,15 +141,10 @@ STATE_STOPPED = 'T'              # /proc/PID/stat state of a process stopped by 
 # /ee_twist is published in the same call as /joint_states and /ee_pose, with the same stamp,
 # and no contract node subscribes to it: the probe reads it from the start without counting
 # towards any contract subscription, and it is also the witness of the plant's last state.
-LIVENESS_TOPICS = {
-    ENDOSCOPE_PLANT: EE_TWIST,
-    PLANNER: DESIRED_TWIST,
-    SAFETY_FILTER: SAFE_TWIST,
-    VELOCITY_CONTROLLER: JOINT_COMMAND,
-}
+LIVENESS_TOPICS = {**TICK_OUTPUTS, ENDOSCOPE_PLANT: EE_TWIST}
 # Upstream first: the controller sends no command without a fresh plant state, so a quiet plant
 # silences it too, and is named before it.
-LIVENESS_ORDER = (ENDOSCOPE_PLANT, PLANNER, SAFETY_FILTER, VELOCITY_CONTROLLER, RECORDER)
+LIVENESS_ORDER = (*LOOP_CHAIN, *(name for name in NODE_NAMES if name not in LOOP_CHAIN))
 # Quiet is held against a node only for the time its main thread was not runnable (neither on a
 # CPU nor waiting for one, from /proc/PID/schedstat): stopped, blocked, hung. A node that was
 # busy or starved by an overloaded machine is not stopped or hung (its downstream watchdogs
@@ -147,13 +154,14 @@ STARVED_SHARE = 0.5
 MAX_STARVED_S = 2.0
 # Lockstep: the order in which one tick's outputs appear; the loop waits on the first node whose
 # output is older than the one before it.
-LOCKSTEP_CHAIN = (ENDOSCOPE_PLANT, PLANNER, SAFETY_FILTER, VELOCITY_CONTROLLER)
+LOCKSTEP_CHAIN = LOOP_CHAIN
 
 
-class LaunchError(RuntimeError):
+class LaunchError(EsdError, RuntimeError):
     """The multi-process graph could not start, connect or run; the message says which node."""
 
     result: LaunchResult | None = None   # what ran, when it failed during the run (stopped)
+    node: str | None = None   # the node it concerns, when it concerns one
 
 
 class NodeDiedError(LaunchError):
@@ -329,11 +337,11 @@ class LaunchResult:
     wall_seconds: float                # wall time from a connected graph to the end of the run
     sim_seconds: float | None          # lockstep: last /clock time seen by the probe
     interrupted: bool                  # Ctrl-C / SIGTERM ended the run
-    returncodes: dict[str, int]        # every node's exit status after the stop
+    returncodes: dict[str, int | None]  # every node's exit status after the stop (None: none)
     escalations: dict[str, str]        # nodes that needed SIGTERM or SIGKILL to stop
     log_dir: Path
     kicks: int                         # lockstep: zero-effort commands the probe sent at tick 0
-    pids: dict[str, int]               # the node processes (all reaped when run() returns)
+    pids: dict[str, int | None]        # the node processes (all reaped when run() returns)
     faults: tuple[InjectedFault, ...] = ()
     # The longest each node was quiet while the run went on (s, sampled at every poll), and the
     # longest quiet beyond the timeout that was forgiven because the node was starved of CPU.
@@ -682,34 +690,17 @@ def process_exists(pid: int) -> bool:
 # --- What a connected graph looks like ---------------------------------------------------------
 
 
-def expected_endpoints(
-    started: Collection[str], mode: RunMode
-) -> dict[str, tuple[frozenset[str], frozenset[str]]]:
+def expected_endpoints(started: Collection[str], mode: RunMode) -> dict[str, Endpoints]:
     """
-    List the publishers and subscriptions the started nodes create, per topic.
+    List the publishers and subscriptions the started nodes create, per topic (the registry's).
 
-    :param started: the contract nodes running.
+    :param started: the registry nodes running.
     :param mode: lockstep adds every sim-time node's /clock subscription.
-    :return: topic -> (publishing nodes, subscribing nodes), only topics with any of them.
+    :return: topic -> its expected endpoints, only topics with any of them.
     """
-    started = set(started)
-    recorded = {spec.name for spec in RECORDED_TOPICS} if RECORDER in started else set()
-    expected: dict[str, tuple[frozenset[str], frozenset[str]]] = {}
-    for name, spec in TOPICS.items():
-        publishers = {spec.publisher} & started
-        subscribers = set(spec.subscribers) & started
-        if name in recorded:
-            subscribers.add(RECORDER)
-        if name == CLOCK and mode is RunMode.LOCKSTEP:
-            subscribers |= started - {ENDOSCOPE_PLANT}
-        if publishers or subscribers:
-            expected[name] = (frozenset(publishers), frozenset(subscribers))
-    diagnostics_publishers = started - {RECORDER}
-    diagnostics_subscribers = {RECORDER} if DIAGNOSTICS in recorded else set()
-    if diagnostics_publishers or diagnostics_subscribers:
-        expected[DIAGNOSTICS] = (frozenset(diagnostics_publishers),
-                                 frozenset(diagnostics_subscribers))
-    return expected
+    clock_readers = ([name for name in started if node_spec(name).takes(RunParameter.SIM_TIME)]
+                     if mode is RunMode.LOCKSTEP else [])
+    return registry_endpoints(started, clock_readers=clock_readers)
 
 
 class OutputWatch:
@@ -777,8 +768,9 @@ class OutputWatch:
             sequence = info.get('publication_sequence_number')
             self.sequence = int(sequence) if sequence is not None else None
             received = int(info.get('received_timestamp') or 0) or time.time_ns()
-            if (self._stale_after_ns is not None
-                    and received - self.stamp_ns > self._stale_after_ns):
+            stamp_ns = self.stamp_ns
+            if (self._stale_after_ns is not None and stamp_ns is not None
+                    and received - stamp_ns > self._stale_after_ns):
                 self.stale_arrival_ns = received
 
     def judge_from(self, start_ns: int) -> None:
@@ -846,14 +838,14 @@ class GraphProbe:
         rclpy.init(args=['--ros-args', '--log-level', 'warn'], context=self.context,
                    signal_handler_options=SignalHandlerOptions.NO)
         self.node = Node(PROBE_NODE_NAME, context=self.context)
-        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor: SingleThreadedExecutor | None = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         # The watches' readers live on a node no executor spins: the probe takes their newest
         # samples when it polls, instead of waking for each of thousands per second.
         self.watch_node = Node(f'{PROBE_NODE_NAME}_watch', context=self.context)
         self.clock_ns: int | None = None   # last /clock time received (lockstep)
         self.clock_messages = 0
-        self._kick_publisher = None
+        self._kick_publisher: Publisher | None = None
         # Best effort depth 1, like rclpy's own TimeSource: the probe only needs the latest, and
         # never slows a reliable writer down.
         latest = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
@@ -897,7 +889,8 @@ class GraphProbe:
 
         :param timeout_s: at most this long (s); the launcher's wait primitive.
         """
-        self.executor.spin_once(timeout_sec=timeout_s)
+        if self.executor is not None:   # None once closed
+            self.executor.spin_once(timeout_sec=timeout_s)
         self.poll_outputs()
 
     def poll_outputs(self) -> None:
@@ -905,28 +898,22 @@ class GraphProbe:
         for watch in self.outputs.values():
             watch.poll()
 
-    def missing(
-        self, expected: dict[str, tuple[frozenset[str], frozenset[str]]]
-    ) -> list[str]:
+    def missing(self, expected: Mapping[str, Endpoints]) -> list[str]:
         """
         Compare the graph with what is expected.
 
         :param expected: from :func:`expected_endpoints`.
         :return: one line per missing endpoint, e.g. '/ee_pose: no subscription of planner'.
         """
-        missing = []
-        for topic, (publishers, subscribers) in expected.items():
-            seen_publishers = {
-                info.node_name for info in self.node.get_publishers_info_by_topic(topic)
-            }
-            seen_subscribers = {
-                info.node_name for info in self.node.get_subscriptions_info_by_topic(topic)
-            }
-            missing += [f'{topic}: no publisher of {node}'
-                        for node in sorted(publishers - seen_publishers)]
-            missing += [f'{topic}: no subscription of {node}'
-                        for node in sorted(subscribers - seen_subscribers)]
-        return missing
+        seen = {
+            topic: Endpoints(
+                tuple(info.node_name for info in self.node.get_publishers_info_by_topic(topic)),
+                tuple(info.node_name
+                      for info in self.node.get_subscriptions_info_by_topic(topic)),
+            )
+            for topic in expected
+        }
+        return [str(link) for link in missing_links(expected, seen)]
 
     def kick(self) -> bool:
         """
@@ -1015,6 +1002,13 @@ class Launcher:
         self._period_ns = round(NS_PER_S / options.rate_hz)
         self._flush_period: float | None = None   # s, read once from the parameters
 
+
+    @property
+    def _live_probe(self) -> GraphProbe:
+        """:return: the graph probe of the running launch (set by run() before any watch)."""
+        if self.probe is None:
+            raise LaunchError('the graph probe is not running: the launch has not started')
+        return self.probe
     def request_stop(self) -> None:
         """Stop the run at the next poll, in order (what Ctrl-C and SIGTERM do)."""
         self._stop_requested = True
@@ -1038,7 +1032,7 @@ class Launcher:
         :raises LaunchError: when the graph does not connect or lockstep stalls.
         """
         options = self.options
-        previous: dict[int, Any] = {}
+        previous: dict[signal.Signals, Any] = {}
         if threading.current_thread() is threading.main_thread():
             for signum in (signal.SIGINT, signal.SIGTERM):
                 previous[signum] = signal.signal(signum, self._on_signal)
@@ -1163,7 +1157,7 @@ class Launcher:
         while True:
             if self._check(plant_may_finish=plant_may_finish):
                 return True
-            missing = self.probe.missing(expected)
+            missing = self._live_probe.missing(expected)
             if not missing:
                 return False
             if time.monotonic() > deadline:
@@ -1171,7 +1165,7 @@ class Launcher:
                     f'graph not connected after {self.options.connect_timeout_s:g} s '
                     f'(started: {", ".join(started)}); missing: {"; ".join(missing)}'
                 )
-            self.probe.spin()
+            self._live_probe.spin()
 
     def _wait_plant_started(self) -> bool:
         """
@@ -1181,7 +1175,7 @@ class Launcher:
         :raises LaunchError: after the connect timeout, with the plant's last log lines.
         """
         deadline = time.monotonic() + self.options.connect_timeout_s
-        while not self.probe.plant_started:
+        while not self._live_probe.plant_started:
             if self._check(plant_may_finish=True):
                 return True
             if time.monotonic() > deadline:
@@ -1190,7 +1184,7 @@ class Launcher:
                     f'endoscope_plant published no state within {self.options.connect_timeout_s:g}'
                     f' s of a connected graph; its last log lines: {tail}'
                 )
-            self.probe.spin()
+            self._live_probe.spin()
         return False
 
     # --- The running graph: faults and liveness ------------------------------------------------
@@ -1198,7 +1192,7 @@ class Launcher:
     def _begin_run(self, run_start: float) -> None:
         """Start watching the control nodes' outputs and the bag; schedule the faults."""
         self._run_start = run_start
-        self.probe.watch_outputs()
+        self._live_probe.watch_outputs()
         self._bag_size, self._bag_grew_at = self._bag_bytes(), run_start
         self._last_poll = None
         self._sample_cpu(run_start)   # what each node did is known from the start
@@ -1220,11 +1214,14 @@ class Launcher:
 
     def _inject_due(self, now: float) -> None:
         """Send every scheduled fault signal that is due, saying what was done and when."""
-        while self._schedule and self._run_start + self._schedule[0].at_s <= now:
+        run_start = self._run_start
+        if run_start is None:
+            return
+        while self._schedule and run_start + self._schedule[0].at_s <= now:
             event = self._schedule.pop(0)
             spec = self.options.faults[event.index]
             process = self.processes[spec.node]
-            at_s = time.monotonic() - self._run_start
+            at_s = time.monotonic() - run_start
             if not process.running:
                 self._say(f'fault {spec}: {spec.node} is not running at t = {at_s:.3f} s; '
                           f'{event.signum.name} not sent')
@@ -1280,7 +1277,8 @@ class Launcher:
         keep = math.ceil((self.options.liveness_timeout + MAX_STARVED_S)
                          / (PROCESS_CHECK_POLLS * RUN_POLL_S))
         for name, process in self.processes.items():
-            times = scheduler_times(process.pid) if process.running else None
+            pid = process.pid
+            times = scheduler_times(pid) if process.running and pid is not None else None
             if times is not None:
                 history = self._cpu.setdefault(name, collections.deque(maxlen=keep))
                 history.append((now, *times))
@@ -1373,14 +1371,14 @@ class Launcher:
             if name not in self.processes:
                 continue
             stopped_s = now - self._stopped_since[name] if name in self._stopped_since else None
-            watch = self.probe.outputs.get(name)
+            watch = self._live_probe.outputs.get(name)
             quiet_s = limit = None
             what = ''
             if realtime and watch is not None:
                 quiet_s = watch.age_s(now_ns)
                 limit = timeout if watch.samples else max(timeout, WATCH_ARM_TIMEOUT_S)
                 what = f'no {watch.topic}'
-                stale = self.probe.plant_output.stale_arrival_ns
+                stale = self._live_probe.plant_output.stale_arrival_ns
                 if name == VELOCITY_CONTROLLER and stale is not None:
                     # It sends nothing on a stale plant state (the plant brakes then): quiet
                     # only for as long as the plant's states have been arriving fresh.
@@ -1393,7 +1391,7 @@ class Launcher:
             longest = max(quiet_s or 0.0, stopped_s or 0.0)
             if longest > self._longest_quiet.get(name, 0.0):
                 self._longest_quiet[name] = longest
-            if quiet_s is None or quiet_s <= limit:
+            if quiet_s is None or limit is None or quiet_s <= limit:
                 pass
             elif (stopped_s is None and quiet_s <= MAX_STARVED_S
                   and quiet_s - self._runnable_s(name, quiet_s) <= limit):
@@ -1417,7 +1415,7 @@ class Launcher:
         :param stuck_s: wall time without /clock progress (s).
         :return: the error to raise.
         """
-        outputs = self.probe.outputs
+        outputs = self._live_probe.outputs
         waiting = ENDOSCOPE_PLANT
         for previous, node in zip(LOCKSTEP_CHAIN, LOCKSTEP_CHAIN[1:], strict=False):
             before, after = outputs.get(previous), outputs.get(node)
@@ -1445,10 +1443,11 @@ class Launcher:
             if self._check(plant_may_finish=True):
                 return
             self._watch_liveness()
-            self.probe.spin(min(RUN_POLL_S, max(0.0, end - now), self._until_next_fault(now)))
+            self._live_probe.spin(min(RUN_POLL_S, max(0.0, end - now),
+                                      self._until_next_fault(now)))
 
     def _run_lockstep(self) -> None:
-        probe = self.probe
+        probe = self._live_probe
         last_clock, last_progress = probe.clock_ns, time.monotonic()
         while not self._check(plant_may_finish=True):
             self._inject_due(time.monotonic())
@@ -1624,12 +1623,7 @@ def _recorder_flush_period(options: LaunchOptions) -> float:
 # --- Timing measured from the bag --------------------------------------------------------------
 
 # Per node: the per-tick topic that shows it ran (the controller's command carries no stamp).
-NODE_OUTPUT_TOPICS = {
-    ENDOSCOPE_PLANT: JOINT_STATES,
-    PLANNER: DESIRED_TWIST,
-    SAFETY_FILTER: SAFE_TWIST,
-    VELOCITY_CONTROLLER: JOINT_COMMAND,
-}
+NODE_OUTPUT_TOPICS = TICK_OUTPUTS
 STAMPED_OUTPUTS = (JOINT_STATES, DESIRED_TWIST, SAFE_TWIST)
 # /diagnostics keys that describe a node's loop timing, shown as the node reported them.
 DIAGNOSTIC_TIMING_KEYS = (
@@ -1735,9 +1729,9 @@ def measure_timing(bag: Path | str, *, rate_hz: float, mode: RunMode) -> TimingR
     # The plant's reports carry its tick counter and the stamp of a tick: the states it made
     # between two reports are exactly the difference, whatever was lost before or after.
     plant_ticks = recorded_ticks = None
-    reports = [(stamp, _number(values, 'tick'))
-               for stamp, values in diagnostics.get(ENDOSCOPE_PLANT, [])]
-    reports = [(stamp, int(tick)) for stamp, tick in reports if tick is not None]
+    reported = [(stamp, _number(values, 'tick'))
+                for stamp, values in diagnostics.get(ENDOSCOPE_PLANT, [])]
+    reports = [(stamp, int(tick)) for stamp, tick in reported if tick is not None]
     if len(reports) >= 2:
         (first_stamp, first_tick), (last_stamp, last_tick) = reports[0], reports[-1]
         plant_ticks = last_tick - first_tick
@@ -1755,15 +1749,15 @@ def measure_timing(bag: Path | str, *, rate_hz: float, mode: RunMode) -> TimingR
             in_span = (times >= plant_stamps.min()) & (times <= plant_stamps.max())
         count = int(in_span.sum())
         p50 = p99 = None
-        if topic in stamps and count and mode is RunMode.REALTIME:
+        if topic in stamps and records is not None and count and mode is RunMode.REALTIME:
             # Realtime stamps and record times are both this machine's system clock.
             latency = (records.log_times_ns[in_span] - stamps[topic][in_span]) / 1e6
             p50, p99 = (float(value) for value in np.percentile(latency, [50, 99]))
         node_reports = diagnostics.get(node, [])
         last = node_reports[-1][1] if node_reports else {}
         achieved = _number(last, 'achieved_rate_hz')
-        counted = [(stamp, _number(values, 'ticks')) for stamp, values in node_reports]
-        counted = [(stamp, ticks) for stamp, ticks in counted if ticks is not None]
+        reported_ticks = [(stamp, _number(values, 'ticks')) for stamp, values in node_reports]
+        counted = [(stamp, ticks) for stamp, ticks in reported_ticks if ticks is not None]
         if len(counted) >= 2 and counted[-1][0] > counted[0][0]:
             # Over the whole run rather than the last report's window.
             (first_stamp, first_ticks), (last_stamp, last_ticks) = counted[0], counted[-1]

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import enum
 import sys
+from typing import TextIO
 
 from rclpy.context import Context
 from rclpy.executors import Executor, SingleThreadedExecutor
@@ -58,7 +59,7 @@ def make_executor(kind: ExecutorKind, *, context: Context | None = None) -> Exec
     return SingleThreadedExecutor(context=context)
 
 
-def _has_fileno(stream: object) -> bool:
+def _has_fileno(stream: TextIO) -> bool:
     try:
         stream.fileno()
     except (AttributeError, OSError, ValueError):

@@ -1,10 +1,12 @@
 """
 The whole node graph in one process on one executor (what `esd sim` and the tests run).
 
-All five nodes share an explicit rclpy context. The plant starts only when every subscription of
+The nodes are the registry's (esd_ros/contract/registry.py: which, their classes, the run
+settings each takes, their timers' phases), built in its order on one explicit rclpy context.
+The plant starts only when every subscription of
 the contract has matched, so the recorder sees tick 0. lockstep: the run ends when the command
 of the final tick has reached the plant. realtime: the nodes' fixed-rate timers (in the causal
-order of their phases, see esd_ros/ros/nodes/common.py) run on wall time, the executor driven by
+order of their phases, see esd_ros/ros/timing.py) run on wall time, the executor driven by
 spin_once, until the plant has integrated the run duration; then every timer stops, the plant's
 first. Either way (and on Ctrl-C, with a deadline) the recorder is then drained until it holds
 every message the nodes published, the plant's last state included, and closed.
@@ -14,27 +16,54 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from importlib import import_module
 from pathlib import Path
 import signal
 import threading
 import time
-from typing import Any
+from types import FrameType
+from typing import Any, Protocol, TypeVar, cast
 
 import rclpy
+from rclpy.clock import ROSClock
 from rclpy.context import Context
+from rclpy.executors import Executor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerOptions
 from rclpy.time_source import TimeSource
 
-from esd_ros.contract.topics import CLOCK, DIAGNOSTICS, EE_POSE, TOPICS
+from esd_ros.contract.errors import EsdError
+from esd_ros.contract.modes import RunMode
+from esd_ros.contract.registry import (
+    LOOP_CHAIN,
+    NODES,
+    Endpoints,
+    NodeSpec,
+    RunParameter,
+    expected_endpoints,
+    missing_links,
+    node_spec,
+)
+from esd_ros.contract.topics import (
+    CLOCK,
+    EE_POSE,
+    ENDOSCOPE_PLANT,
+    PLANNER,
+    RECORDER,
+    SAFETY_FILTER,
+    VELOCITY_CONTROLLER,
+)
+from esd_ros.contract.units import NS_PER_S
+from esd_ros.ros.diagnostics import CountedPublisher, PublishTap
 from esd_ros.ros.executors import ExecutorKind, make_executor
-from esd_ros.ros.nodes.common import CountedPublisher, PublishTap, RunMode
 from esd_ros.ros.nodes.endoscope_plant import EndoscopePlantNode
 from esd_ros.ros.nodes.planner import PlannerNode
 from esd_ros.ros.nodes.recorder import RecorderNode
 from esd_ros.ros.nodes.safety_filter import SafetyFilterNode
 from esd_ros.ros.nodes.velocity_controller import VelocityControllerNode
+from esd_ros.ros.parameters import LoopSettings
+from esd_ros.ros.timing import FixedRateTimer
 
 SPIN_TIMEOUT_S = 0.05
 DEFAULT_CONNECT_TIMEOUT_S = 15.0
@@ -45,7 +74,7 @@ FOREIGN_CHECK_TICKS = 100
 FOREIGN_CHECK_PERIOD_S = 0.5
 
 
-class GraphError(RuntimeError):
+class GraphError(EsdError, RuntimeError):
     """The in-process graph could not connect, or stopped making progress."""
 
 
@@ -124,7 +153,7 @@ def _record_tap(record: Callable[[bytes], None]) -> PublishTap:
 
 def _stamp_ns(msg: Any) -> int:
     stamp = msg.header.stamp
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+    return int(stamp.sec) * NS_PER_S + int(stamp.nanosec)
 
 
 def _clock_tap(clock_source: TimeSource, record: Callable[[bytes], None] | None) -> PublishTap:
@@ -139,8 +168,102 @@ def _clock_tap(clock_source: TimeSource, record: Callable[[bytes], None] | None)
     return tap
 
 
+NodeT = TypeVar('NodeT', bound=Node)
+_BUILD_ORDER = (*(spec for spec in NODES if spec.name == RECORDER),
+                *reversed([spec for spec in NODES if spec.name != RECORDER]))
+# The registry's timer-driven nodes, in causal order (phase 0 first).
+_TIMED_SPECS = tuple(node_spec(name) for name in LOOP_CHAIN)
+
+
+class TimedNode(Protocol):
+    """A node that runs on a realtime timer of its own (the registry gives it a phase)."""
+
+    settings: LoopSettings
+
+    @property
+    def timer(self) -> FixedRateTimer | None: ...
+
+    def get_name(self) -> str: ...
+
+
+class NodeFactory(Protocol):
+    """A registry node's class: it names itself, and takes its context and parameters."""
+
+    def __call__(self, *, context: Context | None = None,
+                 parameter_overrides: list[Parameter] | None = None) -> Node: ...
+
+
+# What signal.signal() returns: a handler, SIG_DFL/SIG_IGN (ints), or None.
+SignalHandler = Callable[[int, FrameType | None], Any] | int | None
+
+
+def node_class(spec: NodeSpec) -> NodeFactory:
+    """
+    Import a registry node's class.
+
+    :param spec: its registry entry (module and class as data).
+    :return: the rclpy Node subclass.
+    :raises GraphError: when the entry does not name one.
+    """
+    factory = getattr(import_module(spec.module), spec.class_name, None)
+    if not (isinstance(factory, type) and issubclass(factory, Node)):
+        raise GraphError(f'node registry: {spec.module}.{spec.class_name} (node {spec.name!r}) '
+                         'is not an rclpy Node class')
+    # Node's own constructor takes the node name first; each registry class fixes its own.
+    return cast(NodeFactory, factory)
+
+
+def _timer(node: TimedNode) -> FixedRateTimer:
+    """
+    Return a timer-driven node's realtime timer.
+
+    :param node: the node.
+    :return: its timer.
+    :raises GraphError: when it has none (not in realtime).
+    """
+    timer = node.timer
+    if timer is None:
+        raise GraphError(f'{node.get_name()} has no realtime timer')
+    return timer
+
+
+def run_parameters(spec: NodeSpec, options: GraphOptions,
+                   plant_duration_s: float | None) -> dict[str, Any]:
+    """
+    Choose the parameters the graph gives one node: the run settings the registry says it takes.
+
+    :param spec: the node's registry entry.
+    :param options: the run.
+    :param plant_duration_s: the run length the plant runs (None: the scenario's, lockstep).
+    :return: parameter name -> value, the run's ``node_parameters`` of the node last.
+    """
+    lockstep = options.mode is RunMode.LOCKSTEP
+    parameters: dict[str, Any] = {}
+    if spec.takes(RunParameter.SIM_TIME):
+        parameters['use_sim_time'] = lockstep
+    if spec.takes(RunParameter.LOOP):
+        # Every node in the graph's mode at the graph's rate; realtime timers start when the
+        # graph is connected (autostart false), the plant's first.
+        parameters.update(mode=options.mode.value, rate_hz=float(options.rate_hz),
+                          autostart=False)
+    if spec.takes(RunParameter.SCENARIO):
+        parameters['scenario'] = options.scenario
+    if spec.takes(RunParameter.ALPHA) and options.alpha is not None:
+        parameters['alpha'] = float(options.alpha)
+    if spec.takes(RunParameter.DURATION):
+        # The plant runs the run length (realtime: it must have one); the others only record
+        # an override of it.
+        duration = plant_duration_s if spec.name == ENDOSCOPE_PLANT else options.duration
+        if duration is not None:
+            parameters['duration'] = float(duration)
+    if spec.takes(RunParameter.BAG):
+        parameters['bag'] = str(options.bag)
+    parameters.update(options.node_parameters.get(spec.name, {}))
+    return parameters
+
+
 class InProcessGraph:
-    """planner, safety_filter, velocity_controller, endoscope_plant and recorder in one process."""
+    """The registry's nodes (recorder, planner, filter, controller, plant) in one process."""
 
     def __init__(self, options: GraphOptions) -> None:
         """
@@ -158,8 +281,9 @@ class InProcessGraph:
             signal_handler_options=SignalHandlerOptions.NO,
         )
         self.nodes: list[Node] = []
-        self.executor = None
-        self._clock_subscribers = 0
+        self.nodes_by_name: dict[str, Node] = {}
+        self._executor: Executor | None = None
+        self._clock_readers: tuple[str, ...] = ()
         self._tapped: dict[str, list[CountedPublisher]] = {}
         self._unrecorded_foreign: list[str] = []
         self._next_foreign_check = 0.0
@@ -171,55 +295,62 @@ class InProcessGraph:
             self.close()
             raise
 
+    @property
+    def executor(self) -> Executor:
+        """:return: the executor spinning every node."""
+        if self._executor is None:
+            raise GraphError('the in-process graph has no executor (closed, or not built)')
+        return self._executor
+
     def _create_nodes(self) -> None:
         options = self.options
         lockstep = options.mode is RunMode.LOCKSTEP
-        # Every node in the graph's mode at the graph's rate; realtime timers start when the
-        # graph is connected (autostart false), the plant's first.
-        common = {'use_sim_time': lockstep, 'mode': options.mode.value,
-                  'rate_hz': float(options.rate_hz), 'autostart': False}
-        scenario = {'scenario': options.scenario}
-        alpha = {} if options.alpha is None else {'alpha': float(options.alpha)}
-        duration_s = options.duration
-        if duration_s is None and not lockstep:
+        plant_duration_s = options.duration
+        if plant_duration_s is None and not lockstep:
             from esd_ros.core.planner import CutPlanner
             from esd_ros.core.scenario import load_scenario
 
-            duration_s = CutPlanner(load_scenario(options.scenario)).duration
-        duration = {} if duration_s is None else {'duration': float(duration_s)}
-        extra = options.node_parameters
-
-        def build(factory: type[Node], parameters: dict[str, Any], name: str) -> Node:
-            parameters = {**parameters, **extra.get(name, {})}
-            node = factory(context=self.context, parameter_overrides=_overrides(parameters))
+            plant_duration_s = CutPlanner(load_scenario(options.scenario)).duration
+        # The recorder first, so it is there before anything is published (the planner's
+        # latched topics are, while it is built); then the others plant first, the reverse of
+        # the registry's start order. A writer hands a message to its readers here in the order
+        # it matched them: built this way the recorder's /clock subscription comes after its
+        # own TimeSource's, so a bag recorded by subscription has the record times of one
+        # recorded at the publishers (test_graph compares the two).
+        for spec in _BUILD_ORDER:
+            overrides = _overrides(run_parameters(spec, options, plant_duration_s))
+            node = node_class(spec)(context=self.context, parameter_overrides=overrides)
             self.nodes.append(node)
-            return node
-
-        # The recorder first, so it is there before anything is published.
-        self.recorder = build(
-            RecorderNode, {'use_sim_time': lockstep, 'bag': str(options.bag)}, 'recorder'
-        )
-        self.plant = build(
-            EndoscopePlantNode,
-            {**scenario, **duration, 'mode': options.mode.value, 'rate_hz': float(options.rate_hz),
-             'autostart': False},
-            'endoscope_plant',
-        )
-        self.controller = build(VelocityControllerNode, common, 'velocity_controller')
-        self.safety_filter = build(
-            SafetyFilterNode, {**common, **scenario, **alpha}, 'safety_filter'
-        )
-        planner_duration = {} if options.duration is None else duration
-        self.planner = build(
-            PlannerNode, {**common, **scenario, **alpha, **planner_duration}, 'planner'
-        )
+            self.nodes_by_name[spec.name] = node
+        self.recorder = self._node(RECORDER, RecorderNode)
+        self.planner = self._node(PLANNER, PlannerNode)
+        self.safety_filter = self._node(SAFETY_FILTER, SafetyFilterNode)
+        self.controller = self._node(VELOCITY_CONTROLLER, VelocityControllerNode)
+        self.plant = self._node(ENDOSCOPE_PLANT, EndoscopePlantNode)
         if lockstep:
-            self._clock_subscribers = len(self.nodes) - 1  # all but the plant are on sim time
+            # Each sim-time node's TimeSource subscribes to /clock (unless they share one).
+            self._clock_readers = tuple(spec.name for spec in NODES
+                                        if spec.takes(RunParameter.SIM_TIME))
         if options.record_at_publishers:
             self._record_at_publishers()
-        self.executor = make_executor(options.executor, context=self.context)
+        self._executor = make_executor(options.executor, context=self.context)
         for node in self.nodes:
-            self.executor.add_node(node)
+            self._executor.add_node(node)
+
+    def _node(self, name: str, kind: type[NodeT]) -> NodeT:
+        """
+        Look up a node the graph drives directly, by its registry name.
+
+        :param name: the registry name.
+        :param kind: the class the graph drives it as.
+        :return: the node.
+        :raises GraphError: when the registry built something else under that name.
+        """
+        node = self.nodes_by_name.get(name)
+        if not isinstance(node, kind):
+            raise GraphError(f'node registry: {name!r} must be a {kind.__name__}, got '
+                             f'{type(node).__name__}')
+        return node
 
     def _record_at_publishers(self) -> None:
         """
@@ -281,32 +412,45 @@ class InProcessGraph:
         :return: the TimeSource the /clock tap feeds, or None where this rclpy has no per-node
             TimeSource to detach (each node then keeps its subscription).
         """
-        sources = [getattr(node, '_time_source', None) for node in self.nodes
-                   if node is not self.plant]
-        if any(not isinstance(source, TimeSource) for source in sources):
-            return None
+        moved: list[tuple[TimeSource, ROSClock]] = []
+        for node in self.nodes:
+            if node is self.plant:
+                continue
+            source, clock = getattr(node, '_time_source', None), node.get_clock()
+            if not isinstance(source, TimeSource) or not isinstance(clock, ROSClock):
+                return None
+            moved.append((source, clock))
         shared = TimeSource()  # no node: it subscribes to nothing, the /clock tap feeds it
         shared.ros_time_is_active = True
-        for node, source in zip(
-            [node for node in self.nodes if node is not self.plant], sources, strict=True
-        ):
+        for source, clock in moved:
             # rclpy has no public accessor for a node's TimeSource; detach_node() destroys its
             # /clock subscription and leaves the clock on sim time (use_sim_time stays true).
             source.detach_node()
-            shared.attach_clock(node.get_clock())
-        self._clock_subscribers = 0
+            shared.attach_clock(clock)
+        self._clock_readers = ()
         return shared
 
-    def _expected_subscriptions(self) -> dict[str, int]:
-        recorded = set(self.recorder.subscribed_topics)
-        expected = {
-            name: len(spec.subscribers) + (name in recorded) for name, spec in TOPICS.items()
+    def missing_links(self) -> list[str]:
+        """
+        Compare the ROS graph with the registry's, as this graph runs it.
+
+        The recorder's subscriptions are those it still has (a topic recorded at its publishers
+        has none); in lockstep every sim-time node's TimeSource subscribes to /clock, unless
+        they share one.
+
+        :return: one line per missing publisher or subscription; empty: connected.
+        """
+        expected = expected_endpoints(self.nodes_by_name, recorded=self.recorder.subscribed_topics,
+                                      clock_readers=self._clock_readers)
+        seen = {
+            topic: Endpoints(
+                tuple(info.node_name for info in self.plant.get_publishers_info_by_topic(topic)),
+                tuple(info.node_name
+                      for info in self.plant.get_subscriptions_info_by_topic(topic)),
+            )
+            for topic in expected
         }
-        if self.options.mode is RunMode.LOCKSTEP:
-            # every sim-time node's TimeSource subscribes to /clock, unless they share one
-            expected[CLOCK] += self._clock_subscribers
-        expected[DIAGNOSTICS] = int(DIAGNOSTICS in recorded)
-        return expected
+        return [str(link) for link in missing_links(expected, seen)]
 
     def _foreign_topics(self) -> list[str]:
         """:return: the topics recorded at the publishers that also have other publishers."""
@@ -344,30 +488,23 @@ class InProcessGraph:
                     'messages are not in the bag (record_at_publishers=False records them)')
 
     def connected(self) -> bool:
-        """:return: whether every topic has all the subscriptions the graph expects."""
-        return all(
-            self.plant.count_subscribers(topic) >= count
-            for topic, count in self._expected_subscriptions().items()
-        )
+        """:return: whether every topic has all the publishers and subscriptions expected."""
+        return not self.missing_links()
 
     def wait_until_connected(self) -> None:
         """
         Spin until every subscription has matched.
 
-        :raises GraphError: after the connect timeout, naming the topics still missing readers.
+        :raises GraphError: after the connect timeout, naming the endpoints still missing.
         """
         deadline = time.monotonic() + self.options.connect_timeout_s
         while self._subscribe_foreign_topics() or not self.connected():
             if self._stop_requested:
                 raise KeyboardInterrupt
             if time.monotonic() > deadline:
-                missing = {
-                    topic: f'{self.plant.count_subscribers(topic)}/{count}'
-                    for topic, count in self._expected_subscriptions().items()
-                    if self.plant.count_subscribers(topic) < count
-                }
                 raise GraphError(f'graph not connected after '
-                                 f'{self.options.connect_timeout_s} s: {missing}')
+                                 f'{self.options.connect_timeout_s} s: '
+                                 f'{"; ".join(self.missing_links())}')
             self.executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
 
     def run(self, on_spin: Callable[[], None] | None = None) -> GraphRunResult:
@@ -379,7 +516,7 @@ class InProcessGraph:
         :raises GraphError: when the graph does not connect or stalls.
         """
         interrupted = False
-        previous_handlers: dict[int, object] = {}
+        previous_handlers: dict[signal.Signals, SignalHandler] = {}
         if threading.current_thread() is threading.main_thread():
             # SIGINT too: a shell starts background jobs with SIGINT ignored, and a launcher
             # that stops us with SIGINT must still get a closed bag.
@@ -417,7 +554,7 @@ class InProcessGraph:
         return GraphRunResult(
             bag=self.recorder.bag_path,
             ticks=self.plant.tick,
-            sim_seconds=self.plant.tick * self.plant.period_ns * 1e-9,
+            sim_seconds=self.plant.tick * self.plant.period_ns / NS_PER_S,
             wall_seconds=wall_end - wall_start,
             message_counts=dict(self.recorder.message_counts),
             interrupted=interrupted,
@@ -454,7 +591,7 @@ class InProcessGraph:
         # downstream; each timer puts itself on its phase of the period.
         self.plant.start()
         for node in self.timed_nodes[1:]:
-            node.timer.start()
+            _timer(node).start()
         spin_once = self.executor.spin_once
         while not self.plant.finished:
             spin_once(timeout_sec=SPIN_TIMEOUT_S)
@@ -466,16 +603,21 @@ class InProcessGraph:
                 self._check_foreign_publishers()
 
     @property
-    def timed_nodes(self) -> tuple[Node, ...]:
-        """:return: the realtime timer-driven nodes, in causal order (empty in lockstep)."""
+    def timed_nodes(self) -> tuple[TimedNode, ...]:
+        """
+        List the realtime timer-driven nodes: those the registry gives a phase.
+
+        :return: them in causal order, by phase (empty in lockstep).
+        """
         if self.options.mode is RunMode.LOCKSTEP:
             return ()
-        return (self.plant, self.planner, self.safety_filter, self.controller)
+        # A node with a phase runs a FixedRateTimer on it (declare_loop_settings).
+        return tuple(cast(TimedNode, self.nodes_by_name[spec.name]) for spec in _TIMED_SPECS)
 
     def _stop_timers(self) -> None:
         # In causal order: the plant's first, so nothing moves once the others stop.
         for node in self.timed_nodes:
-            node.timer.stop()
+            _timer(node).stop()
 
     def loop_reports(self, wall_seconds: float) -> tuple[LoopReport, ...]:
         """
@@ -486,7 +628,7 @@ class InProcessGraph:
         """
         reports = []
         for node in self.timed_nodes:
-            monitor = node.timer.monitor
+            monitor = _timer(node).monitor
             reports.append(LoopReport(
                 node=node.get_name(),
                 rate_hz=node.settings.rate_hz,
@@ -501,7 +643,7 @@ class InProcessGraph:
         """Stop the run after the current callback; the bag is closed with all received."""
         self._stop_requested = True
 
-    def _on_stop_signal(self, signum: int, frame: object) -> None:
+    def _on_stop_signal(self, signum: int, frame: FrameType | None) -> None:
         # Only a flag: raising inside a callback would go through the executor (and the
         # EventsExecutor is known to crash when a callback raises).
         self.request_stop()
@@ -539,13 +681,14 @@ class InProcessGraph:
             close = getattr(node, 'close', None)
             if close is not None:
                 close()
-            if self.executor is not None:
-                self.executor.remove_node(node)
+            if self._executor is not None:
+                self._executor.remove_node(node)
             node.destroy_node()
         self.nodes.clear()
-        if self.executor is not None:
-            self.executor.shutdown()
-            self.executor = None
+        self.nodes_by_name.clear()
+        if self._executor is not None:
+            self._executor.shutdown()
+            self._executor = None
         if self.context.ok():
             rclpy.shutdown(context=self.context)
 

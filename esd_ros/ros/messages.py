@@ -13,12 +13,13 @@ import enum
 import math
 
 from builtin_interfaces.msg import Time as TimeMsg
-from geometry_msgs.msg import PointStamped, PoseStamped, TwistStamped
+from geometry_msgs.msg import Point, PointStamped, PoseStamped, TwistStamped, Vector3
 import numpy as np
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-from esd_ros.core.timebase import NANOSECONDS_PER_SECOND
+from esd_ros.contract.errors import EsdError
+from esd_ros.contract.units import NS_PER_S
 
 LABEL_SEPARATOR = ','
 
@@ -30,7 +31,7 @@ def stamp_to_ns(stamp: TimeMsg) -> int:
     :param stamp: a builtin_interfaces/Time.
     :return: the same time in integer nanoseconds.
     """
-    return stamp.sec * NANOSECONDS_PER_SECOND + stamp.nanosec
+    return stamp.sec * NS_PER_S + stamp.nanosec
 
 
 def set_stamp(stamp: TimeMsg, time_ns: int) -> None:
@@ -40,10 +41,14 @@ def set_stamp(stamp: TimeMsg, time_ns: int) -> None:
     :param stamp: the builtin_interfaces/Time to fill.
     :param time_ns: the time in integer nanoseconds (>= 0).
     """
-    stamp.sec, stamp.nanosec = divmod(time_ns, NANOSECONDS_PER_SECOND)
+    stamp.sec, stamp.nanosec = divmod(time_ns, NS_PER_S)
 
 
-def vector_of(msg_vector: object) -> np.ndarray:
+# What the fill_* helpers take: a numpy vector or a sequence of floats.
+FloatVector = Sequence[float] | np.ndarray
+
+
+def vector_of(msg_vector: Vector3 | Point) -> np.ndarray:
     """
     Read a message vector as an array.
 
@@ -53,7 +58,7 @@ def vector_of(msg_vector: object) -> np.ndarray:
     return np.array((msg_vector.x, msg_vector.y, msg_vector.z), dtype=float)
 
 
-def set_vector(msg_vector: object, values: Sequence[float]) -> None:
+def set_vector(msg_vector: Vector3 | Point, values: FloatVector) -> None:
     """
     Fill a message vector.
 
@@ -71,8 +76,8 @@ def pose_position(msg: PoseStamped) -> np.ndarray:
 def fill_pose(
     msg: PoseStamped,
     time_ns: int,
-    position: Sequence[float],
-    quaternion: Sequence[float],
+    position: FloatVector,
+    quaternion: FloatVector,
 ) -> None:
     """
     Fill a PoseStamped in place.
@@ -91,8 +96,8 @@ def fill_pose(
 def fill_twist(
     msg: TwistStamped,
     time_ns: int,
-    linear: Sequence[float],
-    angular: Sequence[float] = (0.0, 0.0, 0.0),
+    linear: FloatVector,
+    angular: FloatVector = (0.0, 0.0, 0.0),
 ) -> None:
     """
     Fill a TwistStamped in place.
@@ -107,7 +112,7 @@ def fill_twist(
     set_vector(msg.twist.angular, angular)
 
 
-def fill_point(msg: PointStamped, time_ns: int, point: Sequence[float]) -> None:
+def fill_point(msg: PointStamped, time_ns: int, point: FloatVector) -> None:
     """
     Fill a PointStamped in place.
 
@@ -146,7 +151,7 @@ def array_labels(msg: Float64MultiArray) -> list[str]:
     return msg.layout.dim[0].label.split(LABEL_SEPARATOR)
 
 
-def all_finite(values: Sequence[float]) -> bool:
+def all_finite(values: FloatVector) -> bool:
     """:return: whether every value is a finite float."""
     return all(math.isfinite(v) for v in values)
 
@@ -174,7 +179,7 @@ class Rejection(enum.Enum):
     FOREIGN = 'foreign'            # sent while a publisher other than the registry's is matched
 
 
-class InvalidMessageError(ValueError):
+class InvalidMessageError(EsdError, ValueError):
     """An input message that must not be used; the node answers with its safe output."""
 
     def __init__(self, topic: str, rejection: Rejection, detail: str) -> None:

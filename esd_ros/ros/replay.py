@@ -40,7 +40,9 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rosgraph_msgs.msg import Clock
 
 from esd_ros.bags.reader import BagReader, RawMessage, TopicInfo
+from esd_ros.contract.errors import EsdError
 from esd_ros.contract.topics import CLOCK, DIAGNOSTICS, TOPICS
+from esd_ros.contract.units import NS_PER_S
 from esd_ros.ros.qos import message_class, topic_qos
 
 DEFAULT_WAIT_S = 2.0
@@ -48,11 +50,10 @@ DEFAULT_WAIT_S = 2.0
 REPLAY_QUEUE_DEPTH = 1000
 # How often the subscriber wait polls, and the longest single sleep (stop() is noticed within).
 WAIT_POLL_S = 0.01
-NS_PER_S = 1e9
 DEFAULT_NODE_NAME = 'esd_replay'
 
 
-class ReplayError(ValueError):
+class ReplayError(EsdError, ValueError):
     """The replay cannot start: bad options or nothing to replay; the message says what."""
 
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 from builtin_interfaces.msg import Time as TimeMsg
 from geometry_msgs.msg import Point, PoseStamped
@@ -13,6 +13,15 @@ from std_msgs.msg import ColorRGBA
 from visualization_msgs.msg import Marker, MarkerArray
 
 from esd_ros.contract.topics import BASE_FRAME
+from esd_ros.core.barriers import (
+    Barrier,
+    BarrierKind,
+    BarrierTypeError,
+    Shape,
+    Sphere,
+    barriers_from_scenario,
+    tumor_label,
+)
 from esd_ros.core.planner import CutPlanner
 from esd_ros.core.scenario import Scenario
 
@@ -71,12 +80,70 @@ def _sphere(marker_id: int, center: tuple[float, ...], diameter: float, color: C
     return marker
 
 
+def _sphere_shape_marker(marker_id: int, shape: Shape, color: ColorRGBA,
+                         stamp: TimeMsg) -> Marker:
+    """
+    Draw a sphere boundary.
+
+    :param marker_id: the marker's id.
+    :param shape: a :class:`Sphere`.
+    :param color: its colour.
+    :param stamp: header stamp.
+    :return: a SPHERE marker of the sphere's diameter.
+    """
+    return _sphere(marker_id, shape.center, 2.0 * shape.radius, color, stamp)
+
+
+# How each barrier shape is drawn: a new shape adds its function here (keyed by its type).
+SHAPE_MARKERS: dict[type, Callable[[int, Shape, ColorRGBA, TimeMsg], Marker]] = {
+    Sphere: _sphere_shape_marker,
+}
+
+
+def barrier_marker(marker_id: int, barrier: Barrier, color: ColorRGBA,
+                   stamp: TimeMsg) -> Marker:
+    """
+    Draw a barrier's boundary from its shape (whatever its kind).
+
+    :param marker_id: the marker's id.
+    :param barrier: the barrier.
+    :param color: its colour.
+    :param stamp: header stamp.
+    :return: the marker.
+    :raises BarrierTypeError: if no drawing is registered in :data:`SHAPE_MARKERS` for its
+        shape (a ``TypeError``).
+    """
+    shape = barrier.shape
+    draw = SHAPE_MARKERS.get(type(shape))
+    if draw is None:
+        raise BarrierTypeError(
+            f'barrier {barrier.label!r}: no marker for shape {type(shape).__name__} '
+            f'(known: {", ".join(sorted(cls.__name__ for cls in SHAPE_MARKERS))})'
+        )
+    return draw(marker_id, shape, color, stamp)
+
+
+def _barrier_color(barrier: Barrier, targets: set[str]) -> ColorRGBA:
+    """
+    Pick a barrier's colour.
+
+    :param barrier: the barrier.
+    :param targets: labels of the barriers around the tumors to remove.
+    :return: target or preserved colour for what the tip stays out of, the faint shell colour
+        for what it stays inside.
+    """
+    if barrier.kind is BarrierKind.KEEP_IN:
+        return DEPTH_COLOR
+    return TARGET_COLOR if barrier.label in targets else PRESERVED_COLOR
+
+
 def scenario_markers(scenario: Scenario, planner: CutPlanner, stamp: TimeMsg) -> MarkerArray:
     """
     Build the scenario markers.
 
-    Tumor margin spheres (target vs preserved colours), the depth shell, the marking points
-    (blue safe, red unsafe) and the reference path as a line strip.
+    Every barrier of the scenario drawn from its shape (tumor margins in target vs preserved
+    colours, the depth shell faint), the marking points (blue safe, red unsafe) and the
+    reference path as a line strip.
 
     :param scenario: the effective scenario.
     :param planner: its planner (marking points and path).
@@ -84,13 +151,10 @@ def scenario_markers(scenario: Scenario, planner: CutPlanner, stamp: TimeMsg) ->
     :return: the markers.
     """
     markers: list[Marker] = []
-    for tumor in scenario.tumors:
-        color = TARGET_COLOR if tumor.remove else PRESERVED_COLOR
-        markers.append(_sphere(len(markers), tumor.center, 2.0 * tumor.margin, color, stamp))
-    if scenario.depth is not None:
-        shell_center = scenario.tumor(scenario.depth.tumor).center
+    targets = {tumor_label(tumor.name) for tumor in scenario.removed_tumors}
+    for barrier in barriers_from_scenario(scenario):
         markers.append(
-            _sphere(len(markers), shell_center, 2.0 * scenario.depth.radius, DEPTH_COLOR, stamp)
+            barrier_marker(len(markers), barrier, _barrier_color(barrier, targets), stamp)
         )
     for point in planner.marking_points:
         color = UNSAFE_POINT_COLOR if point.unsafe else SAFE_POINT_COLOR

@@ -38,6 +38,8 @@ from typing import Any
 
 import numpy as np
 
+from esd_ros.contract.units import NS_PER_MS, NS_PER_S, NS_PER_US
+
 # The keys docs/performance.md and issue 6 name; every one is in the output (None if unmeasured).
 FILTER_CONSTRAINT_COUNTS = (1, 2, 4, 8)
 HEADLINE_CONSTRAINTS = 4
@@ -65,9 +67,6 @@ FILTER_SEED = 20260512
 FILTER_MAX_CLEARANCE_M = 1e-2
 FILTER_CLUTTERED_CLEARANCE_M = 2e-3
 FILTER_SPEED_RANGE = (1e-3, 1e-2)
-NS_PER_US = 1e3
-NS_PER_MS = 1e6
-NS_PER_S = 1e9
 
 
 @dataclass(frozen=True)
@@ -171,9 +170,13 @@ def machine_info() -> dict[str, Any]:
 # --- the safety filter -------------------------------------------------------------------------
 
 
+# One safety-filter input: (desired velocity, barrier values, gradients, active rows).
+FilterProblem = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
 def filter_problems(
     count: int, size: int, seed: int, clearance: float = FILTER_MAX_CLEARANCE_M
-) -> list[tuple[np.ndarray, ...]]:
+) -> list[FilterProblem]:
     """
     Draw filter inputs whose desired velocity is unsafe (the solver runs on every one).
 
@@ -188,7 +191,7 @@ def filter_problems(
     :return: ``(desired, values, gradients, active)`` tuples.
     """
     rng = np.random.default_rng(seed + size)
-    problems = []
+    problems: list[FilterProblem] = []
     active = np.ones(size, dtype=bool)
     while len(problems) < count:
         gradients = rng.normal(size=(size, 3))
@@ -371,16 +374,16 @@ def bench_model(settings: BenchSettings) -> dict[str, Any]:
     return out
 
 
-MODEL_STAGES = ('plant_state', 'planner', 'safe_set', 'filter', 'controller', 'limiter',
-                'plant_step')
+MODEL_STAGES = ('plant_state', 'planner', 'safety', 'controller', 'plant_step')
 
 
 def model_ticks(scenario: Any, ticks: int, *, staged: bool) -> np.ndarray:
     """
     Time the model's ticks, each as :func:`esd_ros.core.sim.simulate` runs it.
 
-    The loop mirrors simulate() (without recording): plant state (FK, J), planner, safe set and
-    activation, filter, controller, joint limiter, plant step. The first tenth is a warm-up.
+    The stage objects of simulate()'s loop (esd_ros/core/stages.py), called one by one without
+    recording: plant state (FK, J), planner, safety (safe set, activation, QP), controller with
+    its joint limiter, plant step. The first tenth is a warm-up.
 
     :param scenario: the scenario.
     :param ticks: ticks to run (the plant steps once per tick).
@@ -388,26 +391,17 @@ def model_ticks(scenario: Any, ticks: int, *, staged: bool) -> np.ndarray:
         instead of the whole tick.
     :return: us, (ticks - warm-up,) or (ticks - warm-up, stages).
     """
-    from esd_ros.core.cbf_filter import CbfSafetyFilter
-    from esd_ros.core.controller import DEFAULT_KD, VelocityController
-    from esd_ros.core.limits import JointLimitedRobot, guard_effort
-    from esd_ros.core.planner import CutPlanner
-    from esd_ros.core.plant import EndoscopePlant
-    from esd_ros.core.safe_set import ConstraintActivation, SafeSet
-    from esd_ros.core.sim import effective_alpha
-    from esd_ros.core.timebase import period_ns, seconds
+    from esd_ros.core.sim import SimConfig, closed_loop
+    from esd_ros.core.timebase import seconds
 
-    robot = JointLimitedRobot()
-    planner = CutPlanner(scenario)
-    safe_set = SafeSet.from_scenario(scenario)
-    activation = ConstraintActivation(safe_set)
-    cbf = CbfSafetyFilter(safe_set.size, alpha=effective_alpha(scenario, None))
-    controller = VelocityController(robot, DEFAULT_KD)
-    plant = EndoscopePlant.at_tip_position(scenario.start, period_ns(BENCH_RATE_HZ), robot)
+    loop = closed_loop(scenario, SimConfig(rate_hz=BENCH_RATE_HZ))
+    # Each stage's call, bound once (as ControlTick calls them).
+    planner, safety = loop.control.planner.__call__, loop.control.safety.__call__
+    controller, plant = loop.control.controller.__call__, loop.plant
+    step = plant.__call__
     times = np.zeros((ticks, len(MODEL_STAGES)) if staged else ticks, dtype=np.int64)
     clock = time.perf_counter_ns
-    start_ns = plant.time_ns
-    limits = robot.limits
+    start_ns = loop.control.start_ns
     enabled = gc.isenabled()
     gc.disable()
     try:
@@ -416,26 +410,19 @@ def model_ticks(scenario: Any, ticks: int, *, staged: bool) -> np.ndarray:
             state = plant.state
             position = state.tip_position
             t1 = clock()
-            _, _, desired = planner.desired_velocity(seconds(state.time_ns - start_ns),
-                                                     position)
+            _, desired = planner(seconds(state.time_ns - start_ns), position)
             t2 = clock()
-            values, gradients = safe_set.evaluate(position)
-            active = activation.update(values)
+            result, _ = safety(position, desired)
             t3 = clock()
-            result = cbf.filter(desired, values, gradients, active)
+            effort, _ = controller(state.joint_positions, state.joint_velocities,
+                                   result.safe_velocity)
             t4 = clock()
-            effort = controller.effort(state.joint_positions, state.joint_velocities,
-                                       result.safe_velocity)
+            step(effort)
             t5 = clock()
-            effort, _ = guard_effort(state.joint_positions, state.joint_velocities, effort,
-                                     limits)
-            t6 = clock()
-            plant.step(effort)
-            t7 = clock()
             if staged:
-                times[tick] = (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t6 - t5, t7 - t6)
+                times[tick] = (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4)
             else:
-                times[tick] = t7 - t0
+                times[tick] = t5 - t0
     finally:
         if enabled:
             gc.enable()
@@ -522,23 +509,32 @@ def bench_verify(settings: BenchSettings, verify_bag: Any) -> dict[str, Any]:
 
     :param settings: repeats.
     :param verify_bag: ``(bag, message count, simulated s)`` from the lockstep section.
-    :return: verify_msgs_per_s (median over the timed runs).
+    :return: verify_msgs_per_s (median over the timed runs), and signals_msgs_per_s: the
+        bag -> signals loader alone (what `esd plot` and `esd sweep` read a bag with).
     :raises RuntimeError: if the lockstep section made no bag.
     """
     from esd_ros.analysis.verify import verify_bag as verify
+    from esd_ros.bags.signals import load_signals
 
     if verify_bag is None:
         raise RuntimeError('no lockstep bag to verify (see lockstep_error)')
     bag, messages, simulated = verify_bag
-    walls = []
+    walls: list[float] = []
+    loads: list[float] = []
     for run in range(settings.verify_repeats + 1):
         start = time.perf_counter()
         report = verify(bag)
         wall = time.perf_counter() - start
+        start = time.perf_counter()
+        signals = load_signals(bag)
+        load = time.perf_counter() - start
         if run > 0:
             walls.append(wall)
+            loads.append(load)
     return {
         'verify_msgs_per_s': round(messages / statistics.median(walls)),
+        'signals_msgs_per_s': round(messages / statistics.median(loads)),
+        'signals_tip_samples': len(signals.pose_stamps_ns),
         'verify_bag_messages': messages,
         'verify_bag_sim_seconds': round(simulated, 3),
         'verify_bag_safe': bool(report.safe),
@@ -564,7 +560,7 @@ def command_latencies(controller_trace: Path, plant_trace: Path) -> CommandLaten
     """
     Match the commands the controller sent with those the plant received, by their floats.
 
-    The two traces are the nodes' ``latency_trace`` files (esd_ros.ros.nodes.common.CommandTrace):
+    The two traces are the nodes' ``latency_trace`` files (esd_ros.ros.tracing.CommandTrace):
     the controller's line gives the stamp of the joint state each command was computed from,
     the plant's the time it arrived. /joint_command has no header, so a command is identified
     by its three efforts (exact ``repr`` floats); the same efforts sent more than once (a robot

@@ -11,7 +11,7 @@ writes the figures.
 Per run the table says: the smallest h over the enforced constraints, how far the tip went around
 each removed tumor, the median clearance to its margin (conservatism), the RMS distance of the tip
 to the reference, and the velocity loop's convergence rate ``lambda`` measured from the bag
-(Theorem 3 of the paper needs ``lambda > alpha``).
+(Theorem 3 of the paper needs ``lambda > alpha``), with the estimator ``esd verify`` uses.
 
 Nothing here imports rclpy at module level: a child sets its environment before the graph (and
 with it rclpy) is imported.
@@ -31,9 +31,16 @@ import queue
 import sys
 import threading
 import time
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, Any, TextIO
 
 import numpy as np
+
+from esd_ros.analysis.rates import velocity_loop_rate
+from esd_ros.bags.signals import TimeSeries
+from esd_ros.contract.units import MM_PER_M, UM_PER_M
+
+if TYPE_CHECKING:  # plots imports matplotlib's types only when drawing; this is for the hints
+    from esd_ros.analysis.plots import RunSeries
 
 DOMAIN_ID_ENV = 'ROS_DOMAIN_ID'
 DISCOVERY_RANGE_ENV = 'ROS_AUTOMATIC_DISCOVERY_RANGE'
@@ -44,94 +51,26 @@ PROGRESS_PERIOD_S = 0.25
 PROGRESS_BAR_WIDTH = 28
 # Without a terminal the progress line is printed at most this often (s).
 PLAIN_PROGRESS_PERIOD_S = 5.0
-NS_PER_S = 1e9
-UM_PER_M = 1e6
-MM_PER_M = 1e3
-# The differenced velocity error must change by more than this in one tick (m/s) for its
-# contraction to say something: smaller changes are dominated by the slowly varying forcing
-# (Jacobian and Coriolis terms) that the rate estimate differences away.
-LOOP_RATE_MIN_CHANGE = 1e-6
+# The key sweep.json files written before the estimator was shared with verify used for lambda.
+LEGACY_LAMBDA_KEY = 'lambda_min'
 # The min-h-against-alpha figure: linear within +-0.1 um, logarithmic outside.
 SYMLOG_LINEAR_UM = 0.1
 SYMLOG_TICKS_UM = (-10.0, -1.0, -0.1, 0.0, 0.1, 1.0, 10.0, 100.0, 1000.0)
 
 
-@dataclass(frozen=True)
-class LoopRate:
+def tracking_rms(tip: TimeSeries, reference: TimeSeries) -> float | None:
     """
-    Convergence rate of the velocity loop measured from recorded twists (1/s), model-free.
+    RMS distance of the tip to the reference over the stamps both have.
 
-    With e_k = v_k - vs_k (current minus safe velocity at tick k), the controller's update over
-    one period dt is ``v_{k+1} - vs_k = F (v_k - vs_k) + c_k``, F = exp(-A dt), with a slowly
-    varying forcing c_k (Jacobian and Coriolis terms). Differencing two consecutive updates
-    removes c: ``b_k = F a_k`` with ``a_k = e_k - e_{k-1}`` and
-    ``b_k = (v_{k+1} - vs_k) - (v_k - vs_{k-1})``. Each tick with a sizeable ``a_k`` (after a
-    change of the safe velocity) gives a rate ``-ln(|b_k| / |a_k|) / dt`` along ``a_k``. Only
-    the directions a run excites are measured: the slowest mode of A may be faster or slower.
-    """
-
-    minimum: float
-    median: float
-    samples: int
-
-
-def velocity_loop_rate(
-    safe_times: np.ndarray, safe: np.ndarray, current_times: np.ndarray, current: np.ndarray,
-    period_s: float,
-) -> LoopRate | None:
-    """
-    Measure lambda from recorded safe and current velocities.
-
-    :param safe_times: /safe_twist stamps (s).
-    :param safe: /safe_twist linear velocities (N, 3), m/s.
-    :param current_times: /ee_twist stamps (s).
-    :param current: /ee_twist linear velocities (M, 3), m/s.
-    :param period_s: the plant period (s); only runs of three consecutive ticks are used.
-    :return: the rates, or None when the bag has no such ticks (decimated) or no excitation.
-    """
-    # Match the topics on integer ns stamps, independent of how the times were offset.
-    safe_ns = np.round(np.asarray(safe_times) * NS_PER_S).astype(np.int64)
-    current_ns = np.round(np.asarray(current_times) * NS_PER_S).astype(np.int64)
-    common, safe_index, current_index = np.intersect1d(safe_ns, current_ns,
-                                                       return_indices=True)
-    if common.size < 3 or not math.isfinite(period_s) or period_s <= 0.0:
-        return None
-    period_ns = round(period_s * NS_PER_S)
-    step = np.diff(common) == period_ns
-    middle = np.flatnonzero(step[:-1] & step[1:]) + 1   # k with k-1 and k+1 recorded
-    if middle.size == 0:
-        return None
-    vs = np.asarray(safe)[safe_index]
-    v = np.asarray(current)[current_index]
-    before = (v[middle] - vs[middle]) - (v[middle - 1] - vs[middle - 1])
-    after = (v[middle + 1] - vs[middle]) - (v[middle] - vs[middle - 1])
-    size_before = np.linalg.norm(before, axis=1)
-    size_after = np.linalg.norm(after, axis=1)
-    usable = (size_before > LOOP_RATE_MIN_CHANGE) & (size_after > 0.0)
-    if not usable.any():
-        return None
-    rates = -np.log(size_after[usable] / size_before[usable]) / period_s
-    return LoopRate(minimum=float(rates.min()), median=float(np.median(rates)),
-                    samples=int(usable.sum()))
-
-
-def tracking_rms(pose_times: np.ndarray, tip: np.ndarray, reference_times: np.ndarray,
-                 reference: np.ndarray) -> float | None:
-    """
-    RMS distance of the tip to the reference over the samples of both.
-
-    :param pose_times: /ee_pose stamps (s).
-    :param tip: tip positions (N, 3), m.
-    :param reference_times: /reference stamps (s).
-    :param reference: reference points (M, 3), m.
+    :param tip: /ee_pose positions (m), unique stamps.
+    :param reference: /reference points (m), unique stamps.
     :return: the RMS distance (m), or None when no stamp is common to both.
     """
-    pose_ns = np.round(np.asarray(pose_times) * NS_PER_S).astype(np.int64)
-    reference_ns = np.round(np.asarray(reference_times) * NS_PER_S).astype(np.int64)
-    _, pose_index, reference_index = np.intersect1d(pose_ns, reference_ns, return_indices=True)
-    if pose_index.size == 0:
+    _, tip_index, reference_index = np.intersect1d(tip.stamps_ns, reference.stamps_ns,
+                                                   return_indices=True)
+    if tip_index.size == 0:
         return None
-    error = np.asarray(tip)[pose_index] - np.asarray(reference)[reference_index]
+    error = tip.values[tip_index] - reference.values[reference_index]
     return float(np.sqrt(np.mean(np.sum(error * error, axis=1))))
 
 
@@ -150,7 +89,7 @@ class SweepRow:
     swept_degrees: tuple[float, ...] = ()       # per removed tumor
     median_clearance: tuple[float, ...] = ()    # m, per removed tumor
     tracking_rms: float | None = None           # m
-    lambda_min: float | None = None             # 1/s
+    lambda_low: float | None = None             # 1/s, the judged (5th percentile) rate
     lambda_median: float | None = None          # 1/s
     ticks: int = 0
     wall_seconds: float = 0.0
@@ -171,10 +110,13 @@ class SweepRow:
         return data
 
 
-def row_from_series(alpha: float, series: Any, *, ticks: int = 0,
+def row_from_series(alpha: float, series: RunSeries, *, ticks: int = 0,
                     wall_seconds: float = 0.0) -> SweepRow:
     """
     Summarise one recorded run for the table.
+
+    lambda is :func:`esd_ros.analysis.rates.velocity_loop_rate` over the run's /ee_twist and
+    /safe_twist, the plant period the median /ee_pose step: what ``esd verify`` reports.
 
     :param alpha: the run's CBF gain (1/s).
     :param series: the run read with :func:`esd_ros.analysis.plots.read_series`.
@@ -184,11 +126,12 @@ def row_from_series(alpha: float, series: Any, *, ticks: int = 0,
     """
     report = series.report
     enforced = [c for c in report.constraints if c.min_value is not None]
-    lowest = min(enforced, key=lambda c: c.min_value, default=None)
-    stamps = series.pose_stamps_ns
-    period_s = float(np.median(np.diff(stamps))) / NS_PER_S if stamps.size > 1 else math.nan
-    rate = velocity_loop_rate(series.safe.times, series.safe.values, series.current.times,
-                              series.current.values, period_s) if stamps.size > 1 else None
+    lowest = min(enforced, key=lambda c: c.min_value or 0.0, default=None)
+    tip = series.tip.unique()
+    rate = None
+    if len(tip) > 1:
+        period_ns = int(np.median(np.diff(tip.stamps_ns)))
+        rate = velocity_loop_rate(series.current, series.safe, float(alpha), period_ns)
     return SweepRow(
         alpha=float(alpha),
         bag=str(series.path),
@@ -199,10 +142,9 @@ def row_from_series(alpha: float, series: Any, *, ticks: int = 0,
         tolerance=report.tolerance,
         swept_degrees=tuple(cut.swept_degrees for cut in report.cuts),
         median_clearance=tuple(cut.median_clearance for cut in report.cuts),
-        tracking_rms=tracking_rms(series.tip.times, series.tip.values, series.reference.times,
-                                  series.reference.values),
-        lambda_min=None if rate is None else rate.minimum,
-        lambda_median=None if rate is None else rate.median,
+        tracking_rms=tracking_rms(tip, series.reference),
+        lambda_low=None if rate is None else rate.lambda_low,
+        lambda_median=None if rate is None else rate.lambda_median,
         ticks=ticks,
         wall_seconds=wall_seconds,
     )
@@ -216,7 +158,7 @@ def _number(value: float | None, scale: float, digits: int) -> str:
 
 TABLE_COLUMNS = (   # header, width
     ('alpha (1/s)', 11), ('min h (um)', 12), ('swept (deg)', 12), ('clearance (mm)', 15),
-    ('tracking (mm)', 14), ('lambda min/med (1/s)', 21), ('alpha/lambda', 13),
+    ('tracking (mm)', 14), ('lambda p5/med (1/s)', 21), ('alpha/lambda', 13),
 )
 
 
@@ -227,7 +169,8 @@ def build_table(rows: Sequence[SweepRow]) -> str:
     Columns: alpha; the smallest h over the enforced constraints (um); degrees swept around
     each removed tumor; the median clearance to its margin (mm, conservatism); the RMS distance
     of the tip to the reference (mm); the measured velocity-loop rate lambda, slowest and
-    median (1/s); alpha over the slowest lambda; the verdict.
+    median (1/s, :func:`esd_ros.analysis.rates.velocity_loop_rate`: the 5th percentile is
+    the judged rate); alpha over that rate; the verdict.
 
     :param rows: the runs.
     :return: the table, one line per run after the header.
@@ -239,10 +182,10 @@ def build_table(rows: Sequence[SweepRow]) -> str:
         if row.error is not None:
             cells = [f'{row.alpha:g}'] + ['-'] * (len(widths) - 1)
         else:
-            lam = (f'{_number(row.lambda_min, 1.0, 0)}/{_number(row.lambda_median, 1.0, 0)}'
-                   if row.lambda_min is not None else 'n/a')
-            ratio = (f'{row.alpha / row.lambda_min:.3g}'
-                     if row.lambda_min else 'n/a')
+            lam = (f'{_number(row.lambda_low, 1.0, 0)}/{_number(row.lambda_median, 1.0, 0)}'
+                   if row.lambda_low is not None else 'n/a')
+            ratio = (f'{row.alpha / row.lambda_low:.3g}'
+                     if row.lambda_low else 'n/a')
             cells = [
                 f'{row.alpha:g}',
                 _number(row.min_h, UM_PER_M, 3),
@@ -487,11 +430,11 @@ def first_crossing(rows: Sequence[SweepRow], threshold: float) -> tuple[float, f
     :return: (the largest alpha still at or above it, the next alpha, below it), or None when
         no run is below it or the smallest alpha already is.
     """
-    done = sorted((r for r in rows if r.error is None and r.min_h is not None),
-                  key=lambda r: r.alpha)
-    for previous, row in zip(done, done[1:], strict=False):
-        if previous.min_h >= threshold > row.min_h:
-            return previous.alpha, row.alpha
+    done = sorted(((r.alpha, r.min_h) for r in rows if r.error is None and r.min_h is not None),
+                  key=lambda pair: pair[0])
+    for (previous_alpha, previous_h), (alpha, min_h) in zip(done, done[1:], strict=False):
+        if previous_h >= threshold > min_h:
+            return previous_alpha, alpha
     return None
 
 
@@ -523,6 +466,8 @@ def read_json(path: Path) -> tuple[str, list[SweepRow]]:
         rows = []
         for run in data['runs']:
             fields = {key: value for key, value in run.items() if key != 'verdict'}
+            if LEGACY_LAMBDA_KEY in fields:   # a sweep.json written before lambda_low
+                fields['lambda_low'] = fields.pop(LEGACY_LAMBDA_KEY)
             for key in ('swept_degrees', 'median_clearance'):
                 fields[key] = tuple(fields[key])
             rows.append(SweepRow(**fields))
@@ -544,7 +489,7 @@ def build_alpha_figure(rows: Sequence[SweepRow], scenario: str) -> Any:
     done = sorted((r for r in rows if r.error is None and r.min_h is not None),
                   key=lambda r: r.alpha)
     alphas = np.array([r.alpha for r in done])
-    min_h_um = np.array([r.min_h * UM_PER_M for r in done])
+    min_h_um = np.array([r.min_h for r in done], dtype=float) * UM_PER_M
     figure = Figure(figsize=(13.0, 5.0), dpi=100, layout='constrained')
     conservatism, safety = figure.subplots(1, 2)
     clearance = np.array([r.median_clearance[0] * MM_PER_M if r.median_clearance else np.nan
@@ -568,13 +513,13 @@ def build_alpha_figure(rows: Sequence[SweepRow], scenario: str) -> Any:
     safety.axhline(0.0, color='black', linewidth=0.8)
     safety.axhline(-tolerance_um, color='tab:red', linestyle='--', linewidth=1.0,
                    label=f'verifier tolerance -{tolerance_um:g} um')
-    lambdas = [r.lambda_min for r in done if r.lambda_min is not None]
+    lambdas = [r.lambda_low for r in done if r.lambda_low is not None]
     medians = [r.lambda_median for r in done if r.lambda_median is not None]
     if lambdas:
         high = max(medians or lambdas)
         safety.axvspan(min(lambdas), high, color='tab:orange', alpha=0.2,
                        label=f'measured lambda {min(lambdas):.0f}-{high:.0f} 1/s '
-                       '(slowest-median)')
+                       '(p5-median)')
     for threshold, text in ((0.0, 'h < 0'), (-tolerance_um, 'unsafe')):
         bracket = first_crossing(done, threshold / UM_PER_M)
         if bracket is not None:
@@ -593,7 +538,6 @@ def build_alpha_figure(rows: Sequence[SweepRow], scenario: str) -> Any:
 
 
 __all__ = [
-    'LoopRate',
     'ProgressLine',
     'SweepJob',
     'SweepRow',
@@ -607,6 +551,5 @@ __all__ = [
     'run_job',
     'run_sweep',
     'tracking_rms',
-    'velocity_loop_rate',
     'write_json',
 ]

@@ -36,11 +36,22 @@ from diagnostic_msgs.msg import DiagnosticStatus
 from geometry_msgs.msg import PoseStamped, TwistStamped
 import numpy as np
 from rclpy.clock import Clock, ClockType
+from rclpy.context import Context
 from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.timer import Timer
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
+from esd_ros.contract.modes import RunMode
+from esd_ros.contract.registry import (
+    ANY_NODE,
+    NODE_NAMES,
+    Endpoints,
+    expected_endpoints,
+    missing_links,
+)
 from esd_ros.contract.topics import (
     BASE_FRAME,
     CLOCK,
@@ -50,18 +61,25 @@ from esd_ros.contract.topics import (
     JOINT_COMMAND,
     JOINT_STATES,
     PUBLISHER_HISTORY_DEPTH,
+    RECORDER,
     TOPICS,
     Cadence,
 )
+from esd_ros.contract.units import NS_PER_S
 from esd_ros.core.bounds import MAX_DURATION_S
 from esd_ros.core.brake import JointBrake
-from esd_ros.core.disturbance import Disturbance, disturbance_bound, parse_disturbance
+from esd_ros.core.defaults import DEFAULT_SCENARIO
+from esd_ros.core.disturbance import disturbance_bound, parse_disturbance
 from esd_ros.core.limits import JointLimitedRobot, saturate_effort
 from esd_ros.core.planner import CutPlanner
-from esd_ros.core.plant import EndoscopePlant
 from esd_ros.core.robot import JOINT_NAMES
 from esd_ros.core.scenario import load_scenario
-from esd_ros.core.timebase import NANOSECONDS_PER_SECOND, seconds, tick_count
+from esd_ros.core.stages import PlantStage
+from esd_ros.core.timebase import tick_count
+from esd_ros.core.watchdog import InputState, LatestInput
+from esd_ros.ros.diagnostics import CountedPublisher, DiagnosticsReporter, worst_level
+from esd_ros.ros.guards import GuardedInput, RejectionCounter
+from esd_ros.ros.lifecycle import run_node
 from esd_ros.ros.messages import (
     InvalidMessageError,
     fill_pose,
@@ -69,26 +87,15 @@ from esd_ros.ros.messages import (
     read_effort_command,
     set_stamp,
 )
-from esd_ros.ros.nodes.common import (
-    DEFAULT_SCENARIO,
-    PLANT_PHASE,
-    CountedPublisher,
-    DiagnosticsReporter,
-    FixedRateTimer,
-    GuardedInput,
-    InputState,
-    LatestInput,
+from esd_ros.ros.parameters import (
     ParameterGuard,
-    RejectionCounter,
-    RunMode,
     declare,
     declare_loop_settings,
     in_range,
-    open_command_trace,
-    run_node,
-    worst_level,
 )
 from esd_ros.ros.qos import topic_qos
+from esd_ros.ros.timing import PLANT_PHASE, FixedRateTimer
+from esd_ros.ros.tracing import open_command_trace
 
 AUTOSTART_POLL_S = 0.05  # s, steady time between checks that the graph is connected
 AUTOSTART_LOG_PERIOD_S = 2.0  # s between "waiting for" logs
@@ -112,8 +119,10 @@ COMMAND_HISTORY = 16   # between a command's hold and its timeout: late, not mis
 class EndoscopePlantNode(Node):
     """Simulated endoscope dynamics, publishing its state every tick."""
 
-    def __init__(self, **kwargs: object) -> None:
-        super().__init__(ENDOSCOPE_PLANT, **kwargs)
+    def __init__(self, *, context: Context | None = None,
+                 parameter_overrides: list[Parameter] | None = None) -> None:
+        super().__init__(ENDOSCOPE_PLANT, context=context,
+                         parameter_overrides=parameter_overrides)
         guard = ParameterGuard(self)
         scenario_name = declare(
             self, 'scenario', DEFAULT_SCENARIO,
@@ -133,7 +142,7 @@ class EndoscopePlantNode(Node):
         )
         guard.validate('command_hold', in_range(MIN_COMMAND_HOLD_S, MAX_COMMAND_HOLD_S))
         default_hold = min(COMMAND_HOLD_PERIODS / self.settings.rate_hz,
-                           self.settings.input_timeout_ns / NANOSECONDS_PER_SECOND,
+                           self.settings.input_timeout_ns / NS_PER_S,
                            MAX_COMMAND_HOLD_S)
         command_hold = declare(
             self, 'command_hold', max(MIN_COMMAND_HOLD_S, default_hold),
@@ -141,7 +150,7 @@ class EndoscopePlantNode(Node):
             'the joints coast until it is input_timeout old, then the plant brakes', unit='s',
             low=MIN_COMMAND_HOLD_S, high=MAX_COMMAND_HOLD_S, read_only=True,
         )
-        self._hold_ns = round(command_hold * NANOSECONDS_PER_SECOND)
+        self._hold_ns = round(command_hold * NS_PER_S)
         self._wait_for_recorder = declare(
             self, 'wait_for_recorder', False,
             'autostart: also wait until a recorder subscribes to every per-tick topic',
@@ -169,13 +178,11 @@ class EndoscopePlantNode(Node):
             self.final_tick = None
         self._robot = JointLimitedRobot()
         self._limits = self._robot.limits
-        self.plant = EndoscopePlant.at_tip_position(
-            scenario.start, self.period_ns, self._robot,
-            disturbance=None if self.disturbance.is_zero else Disturbance(
-                self.disturbance, seconds(self.period_ns)),
-        )
+        self.stage = PlantStage.at_start(scenario, self.period_ns, self.disturbance,
+                                         self._robot)
+        self.plant = self.stage.plant
 
-        self._max_catchup = max(1, round(MAX_CATCHUP_S * NANOSECONDS_PER_SECOND
+        self._max_catchup = max(1, round(MAX_CATCHUP_S * NS_PER_S
                                          / self.period_ns))
         # A catch-up burst publishes up to MAX_CATCHUP_S of states at once: the writers keep
         # them all until a recorder in another process has them (reliable, keep-last).
@@ -194,6 +201,13 @@ class EndoscopePlantNode(Node):
             self, Float64MultiArray, JOINT_COMMAND, self.on_joint_command,
             topic_qos(JOINT_COMMAND),
         )
+        per_tick = [name for name, spec in TOPICS.items() if spec.cadence is Cadence.PER_TICK]
+        self._expected_links = expected_endpoints(
+            [name for name in NODE_NAMES if name != RECORDER],
+            recorded=per_tick if self._wait_for_recorder else (), recorder=ANY_NODE,
+        )
+        if self.mode is not RunMode.LOCKSTEP:
+            del self._expected_links[CLOCK]  # realtime: no sim clock
         self.brake = JointBrake.for_rate(self.settings.rate_hz, self._limits)
 
         self._clock_msg = ClockMsg()
@@ -218,7 +232,7 @@ class EndoscopePlantNode(Node):
         self._start_ns = 0
         self._initial_published = False
         self._dropped_periods = 0
-        self._startup_timer = None
+        self._startup_timer: Timer | None = None
         self._connected_polls = 0
         self._step_timer: FixedRateTimer | None = None
         guard.activate()
@@ -256,31 +270,31 @@ class EndoscopePlantNode(Node):
         """:return: the realtime timer (None in lockstep)."""
         return self._step_timer
 
+    def _realtime_timer(self) -> FixedRateTimer:
+        if self._step_timer is None:
+            raise RuntimeError(f'{ENDOSCOPE_PLANT}: no realtime timer in {self.mode.value}')
+        return self._step_timer
+
     def missing_connections(self) -> list[str]:
         """
         List what the autostart still waits for.
 
-        :return: one entry per contract topic without its publisher or all its contract
-            subscribers (plus a recorder on every per-tick topic with ``wait_for_recorder``);
-            for this node's own publishers the subscriptions must be matched, not only known.
+        :return: one line per missing endpoint of the registry's graph (every contract node but
+            the recorder; with ``wait_for_recorder``, a recorder of any name on every per-tick
+            topic); for this node's own publishers the subscriptions must be matched, not only
+            known.
         """
-        recorder = 1 if self._wait_for_recorder else 0
-        own = self.publishers_by_topic
-        missing = []
-        for name, spec in TOPICS.items():
-            per_tick = spec.cadence is Cadence.PER_TICK
-            if name == CLOCK and self.mode is not RunMode.LOCKSTEP:
-                continue
-            needed = len(spec.subscribers) + (recorder if per_tick else 0)
-            if needed == 0:
-                continue
-            publishers = self.count_publishers(name)
-            subscribers = (own[name].get_subscription_count() if name in own
-                           else self.count_subscribers(name))
-            if publishers < 1 or subscribers < needed:
-                missing.append(f'{name} ({publishers}/1 publishers, {subscribers}/{needed} '
-                               'subscribers)')
-        return missing
+        expected = self._expected_links
+        seen = {
+            topic: Endpoints(
+                tuple(info.node_name for info in self.get_publishers_info_by_topic(topic)),
+                tuple(info.node_name for info in self.get_subscriptions_info_by_topic(topic)),
+            )
+            for topic in expected
+        }
+        matched = {topic: publisher.get_subscription_count()
+                   for topic, publisher in self.publishers_by_topic.items() if topic in expected}
+        return [str(link) for link in missing_links(expected, seen, matched)]
 
     def graph_connected(self) -> bool:
         """:return: whether the control loop is closed (autostart)."""
@@ -303,7 +317,8 @@ class EndoscopePlantNode(Node):
             # Cancelled, not destroyed, from inside its own callback: the EventsExecutor may
             # still dispatch an event of it, and one of a destroyed timer crashed the process
             # ("Unable to convert call argument '0'", seen once in CI). The node destroys it.
-            self._startup_timer.cancel()
+            if self._startup_timer is not None:
+                self._startup_timer.cancel()
             self.start()
 
     def start(self) -> None:
@@ -311,7 +326,7 @@ class EndoscopePlantNode(Node):
         if self.started:
             return
         self.started = True
-        if self.mode is RunMode.LOCKSTEP:
+        if self._step_timer is None:  # lockstep
             self._publish_state(self.plant.time_ns)
         else:
             self._step_timer.start()
@@ -345,11 +360,11 @@ class EndoscopePlantNode(Node):
             return
         if not self.started or self.finished:
             return
-        if self.plant.tick >= self.final_tick:
+        if self.final_tick is None or self.plant.tick >= self.final_tick:  # (never None here)
             self.finished = True  # the final tick's command has been received: nothing is lost
             return
         command = self._command.value
-        self.plant.step(self._brake_effort() if command is None else self._saturated(command))
+        self.stage(self._brake_effort() if command is None else self._saturated(command))
         self._publish_state(self.plant.time_ns)
 
     def _effort_at(self, step_ns: int) -> np.ndarray | tuple[float, float, float] | None:
@@ -396,7 +411,8 @@ class EndoscopePlantNode(Node):
         if not self._initial_published:
             # The first tick publishes the initial state; physics time starts here, on the grid.
             self._initial_published = True
-            self._start_ns = now_ns - (now_ns - self._step_timer.offset_ns) % self.period_ns
+            offset_ns = self._realtime_timer().offset_ns
+            self._start_ns = now_ns - (now_ns - offset_ns) % self.period_ns
             self._publish_state(self._start_ns)
             return
         due = (now_ns - self._start_ns) // self.period_ns - self.plant.tick
@@ -410,7 +426,7 @@ class EndoscopePlantNode(Node):
         for _ in range(due):
             step_ns = self._start_ns + self.plant.tick * self.period_ns
             effort = self._effort_at(step_ns) if fresh else None
-            self.plant.step(self._brake_effort() if effort is None else effort)
+            self.stage(self._brake_effort() if effort is None else effort)
             self._publish_state(step_ns + self.period_ns)
             if self.final_tick is not None and self.plant.tick >= self.final_tick:
                 self.finished = True
@@ -472,14 +488,14 @@ class EndoscopePlantNode(Node):
             if command is not InputState.FRESH and self.plant.tick > 0:
                 level = worst_level(level, DiagnosticStatus.ERROR)
                 message = f'{command.value} /joint_command: braking'
-            values.update(self._step_timer.monitor.report(now_ns))
+            values.update(self._realtime_timer().monitor.report(now_ns))
             values.update({
                 'physics_rate_hz': self.settings.rate_hz,
                 'dropped_periods': self._dropped_periods,
                 'command': command.value,
                 'command_age_ms': self._command.age_ms(now_ns),
-                'command_hold_s': self._hold_ns / NANOSECONDS_PER_SECOND,
-                'input_timeout_s': self.settings.input_timeout_ns / NANOSECONDS_PER_SECOND,
+                'command_hold_s': self._hold_ns / NS_PER_S,
+                'input_timeout_s': self.settings.input_timeout_ns / NS_PER_S,
             })
         values.update(self._rejections.counts)
         self._diagnostics.publish(now_ns, level, message, values)

@@ -19,10 +19,14 @@ from builtin_interfaces.msg import Time as TimeMsg
 from diagnostic_msgs.msg import DiagnosticStatus
 from geometry_msgs.msg import PointStamped, PoseStamped, TwistStamped
 from nav_msgs.msg import Path
+import numpy as np
+from rclpy.context import Context
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from std_msgs.msg import String
 from visualization_msgs.msg import MarkerArray
 
+from esd_ros.contract.modes import RunMode
 from esd_ros.contract.topics import (
     BASE_FRAME,
     DESIRED_TWIST,
@@ -33,11 +37,17 @@ from esd_ros.contract.topics import (
     REFERENCE_PATH,
     SCENARIO,
 )
+from esd_ros.contract.units import NS_PER_S
 from esd_ros.core.bounds import MAX_DURATION_S, alpha_limit, check_alpha
-from esd_ros.core.defaults import DEFAULT_ALPHA
+from esd_ros.core.defaults import DEFAULT_ALPHA, DEFAULT_SCENARIO, ZERO_VELOCITY
 from esd_ros.core.planner import DEFAULT_KP, CutPlanner
 from esd_ros.core.scenario import load_scenario
-from esd_ros.core.timebase import NANOSECONDS_PER_SECOND, seconds
+from esd_ros.core.stages import PlannerStage
+from esd_ros.core.timebase import seconds
+from esd_ros.core.watchdog import InputState, LatestInput
+from esd_ros.ros.diagnostics import CountedPublisher, DiagnosticsReporter, worst_level
+from esd_ros.ros.guards import GuardedInput, RejectionCounter, check_stamp
+from esd_ros.ros.lifecycle import run_node
 from esd_ros.ros.messages import (
     InvalidMessageError,
     fill_point,
@@ -46,28 +56,15 @@ from esd_ros.ros.messages import (
     set_stamp,
     stamp_to_ns,
 )
-from esd_ros.ros.nodes.common import (
-    DEFAULT_SCENARIO,
+from esd_ros.ros.parameters import (
     MAX_GAIN,
-    PLANNER_PHASE,
-    CountedPublisher,
-    DiagnosticsReporter,
-    FixedRateTimer,
-    GuardedInput,
-    InputState,
-    LatestInput,
     ParameterGuard,
-    RejectionCounter,
-    RunMode,
-    check_stamp,
     declare,
     declare_loop_settings,
     in_range,
-    realtime_timer,
-    run_node,
-    worst_level,
 )
 from esd_ros.ros.qos import topic_qos
+from esd_ros.ros.timing import PLANNER_PHASE, FixedRateTimer, realtime_timer
 from esd_ros.ros.visualization import (
     DEFAULT_TRAIL_POINTS,
     ScenarioMarkers,
@@ -75,14 +72,14 @@ from esd_ros.ros.visualization import (
 )
 
 DEFAULT_TRAIL_PERIOD_S = 0.1  # s: the tip trail on /markers is updated at 10 Hz, not per tick
-ZERO_VELOCITY = (0.0, 0.0, 0.0)
 
 
 class PlannerNode(Node):
     """Reference trajectory of the cut and the desired velocity along it."""
 
-    def __init__(self, **kwargs: object) -> None:
-        super().__init__(PLANNER, **kwargs)
+    def __init__(self, *, context: Context | None = None,
+                 parameter_overrides: list[Parameter] | None = None) -> None:
+        super().__init__(PLANNER, context=context, parameter_overrides=parameter_overrides)
         guard = ParameterGuard(self)
         scenario_name = declare(
             self, 'scenario', DEFAULT_SCENARIO,
@@ -125,8 +122,8 @@ class PlannerNode(Node):
         self.scenario = loaded.with_overrides(
             alpha=alpha, duration=duration if duration > 0.0 else None
         )
-        self.cut_planner = CutPlanner(self.scenario, kp=kp)
-        guard.apply('kp', self._set_kp)
+        self.stage = PlannerStage(self.scenario, kp=kp)
+        guard.apply('kp', self.stage.set_kp)
 
         self._scenario_pub = CountedPublisher(self, String, SCENARIO)
         self._path_pub = CountedPublisher(self, Path, REFERENCE_PATH)
@@ -149,7 +146,7 @@ class PlannerNode(Node):
         self._desired_msg = TwistStamped()
         self._desired_msg.header.frame_id = BASE_FRAME
         self._trail_stamp = TimeMsg()
-        self._trail_period_ns = round(trail_period * NANOSECONDS_PER_SECOND)
+        self._trail_period_ns = round(trail_period * NS_PER_S)
         self._next_trail_ns: int | None = None
         self._pose = LatestInput(EE_POSE)
         self._rejections = RejectionCounter(self)
@@ -175,9 +172,10 @@ class PlannerNode(Node):
         """:return: the realtime timer (None in lockstep)."""
         return self._timer
 
-    def _set_kp(self, kp: float) -> None:
-        # Same path, new gain: the next desired velocity uses it.
-        self.cut_planner = CutPlanner(self.scenario, kp=kp)
+    @property
+    def cut_planner(self) -> CutPlanner:
+        """:return: the planner in effect (a new one, same path, after a kp change)."""
+        return self.stage.planner
 
     def publish_static(self) -> None:
         """Publish the latched topics: effective scenario, reference path and markers."""
@@ -229,23 +227,23 @@ class PlannerNode(Node):
         if self._diagnostics.due(now_ns):
             self._report(now_ns)
 
-    def _publish_desired(self, stamp_ns: int, position: object) -> None:
-        if position is None:
+    def _publish_desired(self, stamp_ns: int, position: np.ndarray | None) -> None:
+        if position is None or self._start_ns is None:
             fill_twist(self._desired_msg, stamp_ns, ZERO_VELOCITY)
             self._desired_pub.publish(self._desired_msg)
             return
         self._elapsed = seconds(stamp_ns - self._start_ns)
-        reference, _, desired = self.cut_planner.desired_velocity(self._elapsed, position)
+        reference, desired = self.stage(self._elapsed, position)
         fill_point(self._reference_msg, stamp_ns, reference)
         self._reference_pub.publish(self._reference_msg)
         fill_twist(self._desired_msg, stamp_ns, desired)
         self._desired_pub.publish(self._desired_msg)
 
-    def _update_trail(self, stamp_ns: int, position: object) -> None:
+    def _update_trail(self, stamp_ns: int, position: np.ndarray) -> None:
         if self._next_trail_ns is not None and stamp_ns < self._next_trail_ns:
             return
         self._next_trail_ns = stamp_ns + self._trail_period_ns
-        self._markers.add_trail_point(position)
+        self._markers.add_trail_point(position.tolist())
         if self._markers.trail_length >= 2:
             set_stamp(self._trail_stamp, stamp_ns)
             self._markers_pub.publish(self._markers.message(self._trail_stamp))

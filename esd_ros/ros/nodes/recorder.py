@@ -28,9 +28,12 @@ from pathlib import Path
 
 from rcl_interfaces.msg import ParameterEvent
 from rclpy.clock import Clock, ClockType
+from rclpy.context import Context
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.serialization import deserialize_message
 from rclpy.subscription import Subscription
+from rosbags.interfaces import Connection
 
 from esd_ros.bags.writer import DEFAULT_FLUSH_PERIOD_S, BagWriter, Compression
 from esd_ros.contract.topics import (
@@ -39,15 +42,17 @@ from esd_ros.contract.topics import (
     RECORDER,
     RECORDER_QUEUE_DEPTH,
 )
-from esd_ros.ros.nodes.common import declare, run_node
+from esd_ros.ros.lifecycle import run_node
+from esd_ros.ros.parameters import declare
 from esd_ros.ros.qos import message_class, topic_qos
 
 
 class RecorderNode(Node):
     """Record the contract's topics to MCAP."""
 
-    def __init__(self, **kwargs: object) -> None:
-        super().__init__(RECORDER, **kwargs)
+    def __init__(self, *, context: Context | None = None,
+                 parameter_overrides: list[Parameter] | None = None) -> None:
+        super().__init__(RECORDER, context=context, parameter_overrides=parameter_overrides)
         bag = declare(
             self, 'bag', '', 'Output bag directory (must not exist yet)', read_only=True,
         )
@@ -119,7 +124,7 @@ class RecorderNode(Node):
         self.get_logger().info(f'recording {len(topics)} topics to {self.bag_path}')
 
     def _make_recorder(
-        self, topic: str, connection: object, every: int,
+        self, topic: str, connection: Connection, every: int,
         keep: Callable[[bytes], bool] | None = None,
     ) -> Callable[[bytes], None]:
         received_counts, message_counts = self.received_counts, self.message_counts
@@ -148,7 +153,7 @@ class RecorderNode(Node):
         Record a topic at its publishers in this process instead of through a subscription.
 
         The subscription is destroyed; the publishers hand over each serialized message as they
-        send it (:meth:`esd_ros.ros.nodes.common.CountedPublisher.set_tap`), recorded at the node
+        send it (:meth:`esd_ros.ros.diagnostics.CountedPublisher.set_tap`), recorded at the node
         clock's time of sending. Call it before anything is published on the topic: what
         publishers outside this process send is no longer recorded.
 

@@ -15,14 +15,19 @@ runtime: the next tick's QP uses it.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+import enum
+from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticStatus
 from geometry_msgs.msg import PoseStamped, TwistStamped
 import numpy as np
+from rclpy.context import Context
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray
 
+from esd_ros.contract.modes import RunMode
 from esd_ros.contract.topics import (
     BARRIER,
     BASE_FRAME,
@@ -31,16 +36,31 @@ from esd_ros.contract.topics import (
     SAFE_TWIST,
     SAFETY_FILTER,
 )
+from esd_ros.contract.units import NS_PER_S
 from esd_ros.core.bounds import alpha_limit, check_alpha
-from esd_ros.core.cbf_filter import DEFAULT_SOLVER, CbfSafetyFilter, SolverKind
+from esd_ros.core.cbf_filter import DEFAULT_SOLVER, FilterStatus
 from esd_ros.core.defaults import (
     DEFAULT_ALPHA,
     DEFAULT_CHECK_TOLERANCE,
+    DEFAULT_SCENARIO,
     DEFAULT_VELOCITY_SCALE,
+    ZERO_VELOCITY,
 )
-from esd_ros.core.safe_set import ConstraintActivation, SafeSet
+from esd_ros.core.qp_backends import SolverId, SolverKind
 from esd_ros.core.scenario import load_scenario
+from esd_ros.core.stages import SafetyStage
+from esd_ros.core.watchdog import InputState, LatestInput
+from esd_ros.ros.diagnostics import CountedPublisher, DiagnosticsReporter
+from esd_ros.ros.guards import (
+    GuardedInput,
+    LogThrottle,
+    RejectionCounter,
+    check_stamp,
+    foreign_messages,
+)
+from esd_ros.ros.lifecycle import run_node
 from esd_ros.ros.messages import (
+    FloatVector,
     InvalidMessageError,
     fill_twist,
     labelled_array,
@@ -48,38 +68,65 @@ from esd_ros.ros.messages import (
     read_twist_linear,
     stamp_to_ns,
 )
-from esd_ros.ros.nodes.common import (
-    DEFAULT_SCENARIO,
-    FILTER_PHASE,
-    HOLD_STATUSES,
-    CountedPublisher,
-    DiagnosticsReporter,
-    FilterNodeStatus,
-    FixedRateTimer,
-    GuardedInput,
-    InputState,
-    LatestInput,
-    LogThrottle,
-    ParameterGuard,
-    RejectionCounter,
-    RunMode,
-    check_stamp,
-    declare,
-    declare_loop_settings,
-    foreign_messages,
-    realtime_timer,
-    run_node,
-)
+from esd_ros.ros.parameters import ParameterGuard, declare, declare_loop_settings
 from esd_ros.ros.qos import topic_qos
+from esd_ros.ros.timing import FILTER_PHASE, FixedRateTimer, realtime_timer
 
-ZERO_VELOCITY = (0.0, 0.0, 0.0)
+
+class FilterNodeStatus(enum.IntEnum):
+    """
+    The safety_filter node's status on /diagnostics.
+
+    The model's :class:`FilterStatus` (same names and values) plus the node's watchdog status.
+    """
+
+    NOMINAL = FilterStatus.NOMINAL
+    ACTIVE = FilterStatus.ACTIVE
+    HOLD_INFEASIBLE = FilterStatus.HOLD_INFEASIBLE
+    HOLD_CHECK_FAILED = FilterStatus.HOLD_CHECK_FAILED
+    INVALID_INPUT = FilterStatus.INVALID_INPUT
+    STALE_INPUT = 5  # /ee_pose or /desired_twist older than input_timeout: zero velocity
+
+    @classmethod
+    def of(cls, status: FilterStatus) -> FilterNodeStatus:
+        """
+        Map a model status to the node status of the same name.
+
+        :param status: the model's status.
+        :return: the node status.
+        """
+        return cls(int(status))
+
+
+HOLD_STATUSES = frozenset((
+    FilterNodeStatus.HOLD_INFEASIBLE,
+    FilterNodeStatus.HOLD_CHECK_FAILED,
+    FilterNodeStatus.INVALID_INPUT,
+    FilterNodeStatus.STALE_INPUT,
+))
+
+
+# Unpacks and checks one input message: (message, topic, frame) -> the vector it carries.
+Reader = Callable[[Any, str, str], np.ndarray]
+
+
+def solver_name(solver: SolverId) -> str:
+    """
+    Name a QP backend for the diagnostics.
+
+    :param solver: a built-in backend or a plug-in's name.
+    :return: its name.
+    """
+    return solver.value if isinstance(solver, SolverKind) else solver
 
 
 class SafetyFilterNode(Node):
     """Control-barrier-function safety filter over the scenario's safe set."""
 
-    def __init__(self, **kwargs: object) -> None:
-        super().__init__(SAFETY_FILTER, **kwargs)
+    def __init__(self, *, context: Context | None = None,
+                 parameter_overrides: list[Parameter] | None = None) -> None:
+        super().__init__(SAFETY_FILTER, context=context,
+                         parameter_overrides=parameter_overrides)
         guard = ParameterGuard(self)
         scenario_name = declare(
             self, 'scenario', DEFAULT_SCENARIO,
@@ -128,10 +175,8 @@ class SafetyFilterNode(Node):
             'Bounded-disturbance margin: every bound gains |grad h| * delta; 0 = off',
             unit='m/s', low=0.0, high=1.0, read_only=True,
         )
-        self.safe_set = SafeSet.from_scenario(self.scenario)
-        self._activation = ConstraintActivation(self.safe_set)
-        self._filter = CbfSafetyFilter(
-            self.safe_set.size,
+        self.stage = SafetyStage.from_scenario(
+            self.scenario,
             alpha=alpha,
             velocity_scale=velocity_scale,
             check_tolerance=check_tolerance,
@@ -139,6 +184,7 @@ class SafetyFilterNode(Node):
             issf_epsilon=issf_epsilon or None,
             disturbance_margin=disturbance_margin,
         )
+        self.safe_set = self.stage.safe_set
         self._fallbacks = 0
         guard.apply('alpha', self._set_alpha)
 
@@ -189,10 +235,10 @@ class SafetyFilterNode(Node):
     @property
     def alpha(self) -> float:
         """:return: the CBF gain in effect (1/s)."""
-        return self._filter.alpha
+        return self.stage.alpha
 
     def _set_alpha(self, alpha: float) -> None:
-        self._filter.alpha = alpha  # validating setter; the next QP uses it
+        self.stage.alpha = alpha  # validating setter; the next QP uses it
 
     def on_ee_pose(self, msg: PoseStamped) -> None:
         """Keep the tip position; in lockstep filter when its desired twist is already here."""
@@ -210,7 +256,7 @@ class SafetyFilterNode(Node):
         if self.mode is RunMode.LOCKSTEP:
             self._filter_if_paired()
 
-    def _take(self, msg: object, stamp_ns: int, slot: LatestInput, read: object,
+    def _take(self, msg: Any, stamp_ns: int, slot: LatestInput, read: Reader,
               topic: str) -> None:
         try:
             self._inputs[topic].check()
@@ -250,25 +296,21 @@ class SafetyFilterNode(Node):
         self._hold(now_ns, status, self._pose.value if pose is InputState.FRESH else None)
 
     def _solve(self, stamp_ns: int, position: np.ndarray, desired: np.ndarray) -> None:
-        values, gradients = self.safe_set.evaluate(position)
-        active = self._activation.update(values)
-        result = self._filter.filter(desired, values, gradients, active)
-        self.last_alpha = self._filter.alpha
+        result, values = self.stage(position, desired)
+        self.last_alpha = self.stage.alpha
         self._last_solve_time_s = result.solve_time_s
-        if result.solver is not None and result.solver is not self._filter.solver:
+        if result.solver is not None and result.solver is not self.stage.solver:
             self._fallbacks += 1
         self._publish(stamp_ns, FilterNodeStatus.of(result.status), result.safe_velocity,
                       values)
 
-    def _hold(self, stamp_ns: int, status: FilterNodeStatus, position: object) -> None:
+    def _hold(self, stamp_ns: int, status: FilterNodeStatus,
+              position: np.ndarray | None) -> None:
         # Zero velocity; the barrier values are still reported when the pose is usable.
-        values = self._unknown_values
-        if position is not None:
-            values, _ = self.safe_set.evaluate(position)
-            self._activation.update(values)
+        values = self._unknown_values if position is None else self.stage.observe(position)
         self._publish(stamp_ns, status, ZERO_VELOCITY, values)
 
-    def _publish(self, stamp_ns: int, status: FilterNodeStatus, velocity: Sequence[float],
+    def _publish(self, stamp_ns: int, status: FilterNodeStatus, velocity: FloatVector,
                  values: np.ndarray) -> None:
         self._status_counts[status] += 1
         self.last_status = status
@@ -296,12 +338,12 @@ class SafetyFilterNode(Node):
             'status_code': int(self.last_status),
             'active_constraints': ','.join(
                 label
-                for label, active in zip(self.safe_set.labels, self._activation.active,
+                for label, active in zip(self.safe_set.labels, self.stage.activation.active,
                                          strict=True)
                 if active
             ),
-            'alpha': self._filter.alpha,
-            'solver': self._filter.solver.value,
+            'alpha': self.stage.alpha,
+            'solver': solver_name(self.stage.solver),
             'solver_fallbacks': self._fallbacks,
             'last_solve_time_us': f'{self._last_solve_time_s * 1e6:.1f}',
             'rejected_inputs': self._rejections.total,
@@ -315,7 +357,7 @@ class SafetyFilterNode(Node):
                 'rate_hz': self.settings.rate_hz,
                 'pose_age_ms': self._pose.age_ms(now_ns),
                 'desired_age_ms': self._desired.age_ms(now_ns),
-                'input_timeout_s': self.settings.input_timeout_ns / 1e9,
+                'input_timeout_s': self.settings.input_timeout_ns / NS_PER_S,
             })
         values.update(self._rejections.counts)
         self._diagnostics.publish(now_ns, level, self.last_status.name, values)

@@ -28,10 +28,13 @@ from collections.abc import Sequence
 from diagnostic_msgs.msg import DiagnosticStatus
 from geometry_msgs.msg import TwistStamped
 import numpy as np
+from rclpy.context import Context
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
+from esd_ros.contract.modes import RunMode
 from esd_ros.contract.topics import (
     BASE_FRAME,
     JOINT_COMMAND,
@@ -39,45 +42,34 @@ from esd_ros.contract.topics import (
     SAFE_TWIST,
     VELOCITY_CONTROLLER,
 )
+from esd_ros.contract.units import NS_PER_S
 from esd_ros.core.bounds import check_gains, stable_gains
-from esd_ros.core.controller import DEFAULT_KD, VelocityController
-from esd_ros.core.limits import guard_effort
+from esd_ros.core.controller import DEFAULT_KD
+from esd_ros.core.defaults import ZERO_VELOCITY
 from esd_ros.core.robot import JOINT_NAMES, EndoscopeRobot
+from esd_ros.core.stages import ControllerStage
+from esd_ros.core.watchdog import InputState, LatestInput
+from esd_ros.ros.diagnostics import CountedPublisher, DiagnosticsReporter, worst_level
+from esd_ros.ros.guards import GuardedInput, RejectionCounter, check_stamp, foreign_messages
+from esd_ros.ros.lifecycle import run_node
 from esd_ros.ros.messages import (
+    FloatVector,
     InvalidMessageError,
     labelled_array,
     read_joint_state,
     read_twist_linear,
     stamp_to_ns,
 )
-from esd_ros.ros.nodes.common import (
-    CONTROLLER_PHASE,
-    CountedPublisher,
-    DiagnosticsReporter,
-    FixedRateTimer,
-    GuardedInput,
-    InputState,
-    LatestInput,
-    ParameterGuard,
-    RejectionCounter,
-    RunMode,
-    check_stamp,
-    declare,
-    declare_loop_settings,
-    foreign_messages,
-    open_command_trace,
-    realtime_timer,
-    run_node,
-    worst_level,
-)
+from esd_ros.ros.parameters import ParameterGuard, declare, declare_loop_settings
 from esd_ros.ros.qos import topic_qos
+from esd_ros.ros.timing import CONTROLLER_PHASE, FixedRateTimer, realtime_timer
+from esd_ros.ros.tracing import open_command_trace
 
 ZERO_EFFORT = (0.0, 0.0, 0.0)
-ZERO_VELOCITY = (0.0, 0.0, 0.0)
 MAX_KD = 1e3  # upper end of each gain's descriptor range; check_gains is the real bound
 
 
-def _gains_reason(value: object, rate_hz: float) -> str | None:
+def _gains_reason(value: Sequence[float], rate_hz: float) -> str | None:
     gains = list(value)
     if len(gains) != len(JOINT_NAMES):
         return f'needs {len(JOINT_NAMES)} gains ({", ".join(JOINT_NAMES)}), got {gains}'
@@ -90,8 +82,10 @@ def _gains_reason(value: object, rate_hz: float) -> str | None:
 class VelocityControllerNode(Node):
     """Model-free joint-effort velocity controller."""
 
-    def __init__(self, **kwargs: object) -> None:
-        super().__init__(VELOCITY_CONTROLLER, **kwargs)
+    def __init__(self, *, context: Context | None = None,
+                 parameter_overrides: list[Parameter] | None = None) -> None:
+        super().__init__(VELOCITY_CONTROLLER, context=context,
+                         parameter_overrides=parameter_overrides)
         guard = ParameterGuard(self)
         self.settings = declare_loop_settings(
             self, guard, phase=CONTROLLER_PHASE,
@@ -106,9 +100,7 @@ class VelocityControllerNode(Node):
             'scaled down where the rate needs it for stability; runtime: next tick)',
             unit='N s/m, N m s/rad, N m s/rad', low=0.0, high=MAX_KD, array_of=float,
         )
-        robot = EndoscopeRobot()
-        self._limits = robot.parameters.joint_limits
-        self._controller = VelocityController(robot, kd)
+        self.stage = ControllerStage(EndoscopeRobot(), kd)
         guard.apply('kd', self._set_kd)
         self._command_pub = CountedPublisher(self, Float64MultiArray, JOINT_COMMAND)
         self._diagnostics = DiagnosticsReporter(self, period_s=self.settings.diagnostics_period_s)
@@ -150,10 +142,10 @@ class VelocityControllerNode(Node):
     @property
     def kd(self) -> np.ndarray:
         """:return: the gains in effect."""
-        return self._controller.kd
+        return self.stage.kd
 
     def _set_kd(self, kd: Sequence[float]) -> None:
-        self._controller.kd = kd  # validating setter; the next command uses it
+        self.stage.kd = kd  # validating setter; the next command uses it
 
     def on_joint_states(self, msg: JointState) -> None:
         """Keep the joint state (reordered to d1, theta2, theta3); lockstep: command if paired."""
@@ -248,27 +240,19 @@ class VelocityControllerNode(Node):
             self._publish(stamp_ns, ZERO_EFFORT, braking=True)
             return
         position, velocity = state
-        effort, limited = guard_effort(
-            position, velocity, self._controller.effort(position, velocity, ZERO_VELOCITY),
-            self._limits,
-        )
+        effort, limited = self.stage(position, velocity, ZERO_VELOCITY)
         if limited:
             self._limited_commands += 1
         self._publish(stamp_ns, effort, braking=True)
 
     def _command(self, stamp_ns: int, safe_velocity: np.ndarray) -> None:
         position, velocity = self._state.value
-        effort, limited = guard_effort(
-            position, velocity,
-            self._controller.effort(position, velocity, safe_velocity),
-            self._limits,
-        )
+        effort, limited = self.stage(position, velocity, safe_velocity)
         if limited:
             self._limited_commands += 1
         self._publish(stamp_ns, effort)
 
-    def _publish(self, stamp_ns: int, effort: Sequence[float], *, braking: bool = False,
-                 ) -> None:
+    def _publish(self, stamp_ns: int, effort: FloatVector, *, braking: bool = False) -> None:
         self._last_commanded_ns = stamp_ns
         self._command_msg.data = effort
         self._command_pub.publish(self._command_msg)
@@ -299,7 +283,7 @@ class VelocityControllerNode(Node):
             'foreign_messages': foreign,
             'rejected_states': sum(n for key, n in self._rejections.counts.items()
                                    if key.startswith('rejected_joint_states')),
-            'kd': [float(gain) for gain in self._controller.kd],
+            'kd': [float(gain) for gain in self.stage.kd],
         }
         if braking:
             level = worst_level(level, DiagnosticStatus.ERROR)
@@ -317,7 +301,7 @@ class VelocityControllerNode(Node):
                 'joint_states_age_ms': self._state.age_ms(now_ns),
                 'safe_twist': safe.value,
                 'safe_twist_age_ms': self._safe.age_ms(now_ns),
-                'input_timeout_s': timeout / 1e9,
+                'input_timeout_s': timeout / NS_PER_S,
                 'ticks_without_new_state': self._repeat_ticks,
             })
         values.update(self._rejections.counts)

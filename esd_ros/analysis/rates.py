@@ -1,0 +1,148 @@
+"""
+The velocity loop's convergence rate lambda, measured from a bag: one estimator for every tool.
+
+The paper's Theorem 3 needs the velocity loop to track the safe velocity faster than the CBF
+gain: the tip velocity ``x'`` converges to ``xs'`` with rate ``lambda > alpha``. ``esd verify``
+judges that precondition and ``esd sweep`` tabulates lambda against alpha; both call
+:func:`velocity_loop_rate`, so they report the same lambda for the same bag.
+
+Which definition, and why. Two estimators existed and disagreed on the same full-rate bag
+(``esd sim scenario1 --duration 4``): verify 252.5 1/s least squares and 208.0 1/s 5th
+percentile; sweep 215.8 1/s minimum and 219.6 1/s median. With ``e_k = x'_k - xs'_k``, one
+period of the model-free loop ``u = -kd J^+ e`` gives
+
+    x'_{k+1} - xs'_k = F e_k + c_k,    F ~ exp(-A dt),  A = J M^-1 kd J^+,
+
+where ``c_k`` is the part of the update that does not depend on the error: the change of the
+Jacobian along the motion, Coriolis terms, gravity and any disturbance. lambda is the rate of
+``F`` alone, the homogeneous error dynamics the theorem's ``|e(t)| <= |e(0)| exp(-lambda t)`` is
+about, and the worst case of it: the slowest mode. ``A`` is similar to ``M^-1 kd``, whose
+eigenvalues along that run are 149-167, 195-208 and 220-270 1/s: both former estimators read
+the fast mode and overstated the rate the theorem needs.
+
+* The former verify estimator fitted ``x'_{k+1} - xs'_k`` against ``e_k`` directly, so ``c``
+  entered the ratio (its least-squares fit read 252.5 1/s, faster than any mode).
+* The former sweep estimator differenced two consecutive updates, ``b_k = F a_k`` with
+  ``a_k = e_k - e_{k-1}`` and ``b_k = (x'_{k+1} - xs'_k) - (x'_k - xs'_{k-1})``, which removes a
+  slowly varying ``c``, and took the norm ratio ``|b_k| / |a_k|``, the contraction of ``|e|``
+  itself (a projection ``<b, a> / |a|^2`` reads a rotated ``F a`` as faster). That definition is
+  kept. Its fixed threshold (``|a| > 1e-6 m/s``) was not: it kept only the large steps of the
+  safe velocity, right after which the fast modes dominate ``a``, and dropped the ticks after
+  them, where the slow mode is what is left (and every tick of a smooth synthetic loop).
+
+So, per tick with ``k-1``, ``k``, ``k+1`` one plant period apart (a decimated bag has none and
+gets no rate, never a rate over ten periods of commands the bag does not hold): the rate
+``-ln(|b_k| / |a_k|) / dt``, over the ticks whose ``|a_k|`` is at least LAMBDA_NOISE_FACTOR
+times the noise floor, the LAMBDA_NOISE_PERCENTILE of the residual of the least-squares linear
+map ``b = F a`` (a matrix: modes of different rates are not noise; smaller changes are dominated
+by what the loop does not explain). Reported: the least-squares scalar rate ``-ln(rho) / dt``,
+the LAMBDA_LOW_PERCENTILE of the per-tick rates (the conservative value judged against alpha)
+and their median. On the bag above: 142.6 1/s (5th percentile, just under the slowest mode's
+149 1/s) and 219.6 1/s (median). Only the directions the run excites are measured: the slowest
+mode of ``A`` over the whole workspace may be slower.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+import math
+
+import numpy as np
+
+from esd_ros.bags.signals import TimeSeries
+from esd_ros.contract.units import NS_PER_S
+
+# Per-tick rates only from ticks whose differenced error is at least this many times the
+# LAMBDA_NOISE_PERCENTILE of the fit residual; the judged rate is the LAMBDA_LOW_PERCENTILE.
+LAMBDA_NOISE_FACTOR = 10.0
+LAMBDA_NOISE_PERCENTILE = 95.0
+LAMBDA_LOW_PERCENTILE = 5.0
+# A one-tick contraction at or below this means "converged within the tick": the rate saturates
+# at -ln(floor)/dt instead of going to infinity.
+RHO_FLOOR = 1e-6
+
+
+@dataclass(frozen=True)
+class TrackingReport:
+    """The velocity loop's convergence rate lambda (Theorem 3 needs lambda > alpha)."""
+
+    alpha: float                   # 1/s (the largest in force)
+    pairs: int                     # ticks k with k-1 and k+1 one period apart, x' and xs'
+    lambda_fit: float | None       # 1/s, -ln of the least-squares contraction over all of them
+    lambda_low: float | None       # 1/s, LAMBDA_LOW_PERCENTILE of the per-tick rates
+    lambda_median: float | None    # 1/s, median of the per-tick rates
+    informative_pairs: int         # ticks whose differenced error is well above the noise floor
+    noise_floor: float             # m/s, LAMBDA_NOISE_PERCENTILE of the fit residual
+    precondition_met: bool | None  # lambda_low (lambda_fit without informative ticks) > alpha
+
+    @property
+    def judged(self) -> float | None:
+        """:return: the rate judged against alpha: lambda_low, else lambda_fit (1/s)."""
+        return self.lambda_low if self.lambda_low is not None else self.lambda_fit
+
+
+def velocity_loop_rate(
+    measured: TimeSeries, safe: TimeSeries, alpha: float, period_ns: int
+) -> TrackingReport:
+    """
+    Measure lambda from the recorded tip velocity and safe velocity (see the module docstring).
+
+    :param measured: tip velocity, /ee_twist linear (m/s), unique increasing stamps.
+    :param safe: commanded safe velocity, /safe_twist linear (m/s), unique increasing stamps.
+    :param alpha: CBF gain the rate is judged against (1/s).
+    :param period_ns: the plant period (ns): only ticks one period apart are used.
+    :return: the report (no rate when the bag has no three consecutive ticks of both topics).
+    """
+    empty = TrackingReport(alpha, 0, None, None, None, 0, 0.0, None)
+    if period_ns <= 0:
+        return empty
+    common, measured_index, safe_index = np.intersect1d(
+        measured.stamps_ns, safe.stamps_ns, assume_unique=True, return_indices=True)
+    if common.size < 3:
+        return empty
+    step = np.diff(common) == period_ns
+    middle = np.flatnonzero(step[:-1] & step[1:]) + 1   # k with k-1 and k+1 recorded
+    if middle.size == 0:
+        return empty
+    v = measured.values[measured_index]
+    vs = safe.values[safe_index]
+    before = (v[middle] - vs[middle]) - (v[middle - 1] - vs[middle - 1])     # a_k
+    after = (v[middle + 1] - vs[middle]) - (v[middle] - vs[middle - 1])      # b_k
+    energy = np.einsum('ij,ij->i', before, before)
+    total = float(energy.sum())
+    if total == 0.0:
+        return TrackingReport(alpha, int(middle.size), None, None, None, 0, 0.0, None)
+    period_s = period_ns / NS_PER_S
+    rho = float(np.einsum('ij,ij->i', after, before).sum()) / total
+    lambda_fit = -math.log(max(rho, RHO_FLOOR)) / period_s
+    # What the loop does not explain: the residual of the best linear one-tick map b = F a
+    # (a matrix, so that modes of different rates are not counted as noise).
+    transposed = np.linalg.lstsq(before, after, rcond=None)[0]
+    residual = np.linalg.norm(after - before @ transposed, axis=1)
+    noise = float(np.percentile(residual, LAMBDA_NOISE_PERCENTILE))
+    size_before = np.sqrt(energy)
+    informative = (size_before > 0.0) & (size_before >= LAMBDA_NOISE_FACTOR * noise)
+    low = median = None
+    if np.any(informative):
+        ratios = np.maximum(np.linalg.norm(after[informative], axis=1)
+                            / size_before[informative], RHO_FLOOR)
+        rates = -np.log(ratios) / period_s
+        low = float(np.percentile(rates, LAMBDA_LOW_PERCENTILE))
+        median = float(np.median(rates))
+    judged = low if low is not None else lambda_fit
+    return TrackingReport(
+        alpha=alpha,
+        pairs=int(middle.size),
+        lambda_fit=lambda_fit,
+        lambda_low=low,
+        lambda_median=median,
+        informative_pairs=int(informative.sum()),
+        noise_floor=noise,
+        precondition_met=bool(judged > alpha),
+    )
+
+
+__all__ = [
+    'TrackingReport',
+    'velocity_loop_rate',
+]
