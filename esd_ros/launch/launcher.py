@@ -82,6 +82,7 @@ from esd_ros.contract.topics import (
 )
 from esd_ros.contract.units import NS_PER_S
 from esd_ros.core.defaults import DEFAULT_INPUT_TIMEOUT_S, DEFAULT_LIVENESS_TIMEOUT_S
+from esd_ros.ros.discovery import graph_endpoints
 from esd_ros.ros.qos import message_class
 
 if TYPE_CHECKING:  # rclpy is imported where a probe is made, not with this module
@@ -905,14 +906,7 @@ class GraphProbe:
         :param expected: from :func:`expected_endpoints`.
         :return: one line per missing endpoint, e.g. '/ee_pose: no subscription of planner'.
         """
-        seen = {
-            topic: Endpoints(
-                tuple(info.node_name for info in self.node.get_publishers_info_by_topic(topic)),
-                tuple(info.node_name
-                      for info in self.node.get_subscriptions_info_by_topic(topic)),
-            )
-            for topic in expected
-        }
+        seen = graph_endpoints(self.node, expected)
         return [str(link) for link in missing_links(expected, seen)]
 
     def kick(self) -> bool:

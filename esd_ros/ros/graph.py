@@ -38,7 +38,6 @@ from esd_ros.contract.modes import RunMode
 from esd_ros.contract.registry import (
     LOOP_CHAIN,
     NODES,
-    Endpoints,
     NodeSpec,
     RunParameter,
     expected_endpoints,
@@ -56,6 +55,7 @@ from esd_ros.contract.topics import (
 )
 from esd_ros.contract.units import NS_PER_S
 from esd_ros.ros.diagnostics import CountedPublisher, PublishTap
+from esd_ros.ros.discovery import graph_endpoints
 from esd_ros.ros.executors import ExecutorKind, make_executor
 from esd_ros.ros.nodes.endoscope_plant import EndoscopePlantNode
 from esd_ros.ros.nodes.planner import PlannerNode
@@ -442,14 +442,7 @@ class InProcessGraph:
         """
         expected = expected_endpoints(self.nodes_by_name, recorded=self.recorder.subscribed_topics,
                                       clock_readers=self._clock_readers)
-        seen = {
-            topic: Endpoints(
-                tuple(info.node_name for info in self.plant.get_publishers_info_by_topic(topic)),
-                tuple(info.node_name
-                      for info in self.plant.get_subscriptions_info_by_topic(topic)),
-            )
-            for topic in expected
-        }
+        seen = graph_endpoints(self.plant, expected)
         return [str(link) for link in missing_links(expected, seen)]
 
     def _foreign_topics(self) -> list[str]:

@@ -48,7 +48,6 @@ from esd_ros.contract.modes import RunMode
 from esd_ros.contract.registry import (
     ANY_NODE,
     NODE_NAMES,
-    Endpoints,
     expected_endpoints,
     missing_links,
 )
@@ -78,6 +77,7 @@ from esd_ros.core.stages import PlantStage
 from esd_ros.core.timebase import tick_count
 from esd_ros.core.watchdog import InputState, LatestInput
 from esd_ros.ros.diagnostics import CountedPublisher, DiagnosticsReporter, worst_level
+from esd_ros.ros.discovery import graph_endpoints
 from esd_ros.ros.guards import GuardedInput, RejectionCounter
 from esd_ros.ros.lifecycle import run_node
 from esd_ros.ros.messages import (
@@ -285,13 +285,7 @@ class EndoscopePlantNode(Node):
             known.
         """
         expected = self._expected_links
-        seen = {
-            topic: Endpoints(
-                tuple(info.node_name for info in self.get_publishers_info_by_topic(topic)),
-                tuple(info.node_name for info in self.get_subscriptions_info_by_topic(topic)),
-            )
-            for topic in expected
-        }
+        seen = graph_endpoints(self, expected)
         matched = {topic: publisher.get_subscription_count()
                    for topic, publisher in self.publishers_by_topic.items() if topic in expected}
         return [str(link) for link in missing_links(expected, seen, matched)]
