@@ -73,6 +73,21 @@ def test_decimated_twists_give_no_rate() -> None:
     assert report.pairs == 0 and report.judged is None and report.precondition_met is None
 
 
+def test_a_non_finite_twist_is_left_out_not_fatal() -> None:
+    """A NaN sample drops the tick triples that touch it; the rate comes from the rest."""
+    measured, safe = _loop(RATES, FORCING)
+    clean = velocity_loop_rate(measured, safe, 0.4, PERIOD_NS)
+    values = measured.values.copy()
+    values[250] = np.nan
+    safe_values = safe.values.copy()
+    safe_values[420, 1] = np.inf
+    report = velocity_loop_rate(TimeSeries(measured.stamps_ns, values),
+                                TimeSeries(safe.stamps_ns, safe_values), 0.4, PERIOD_NS)
+    assert report.pairs == clean.pairs - 6
+    assert report.lambda_low == pytest.approx(RATES[0], rel=0.02)
+    assert all(math.isfinite(value) for value in (report.lambda_fit, report.noise_floor))
+
+
 def test_timeseries_unique_and_lookup() -> None:
     """Sort by stamp, keep the first of a repeated stamp, look up only exact stamps."""
     series = TimeSeries.of([3, 1, 3, 2], np.arange(4.0), width=1).unique()

@@ -102,10 +102,14 @@ def velocity_loop_rate(
         return empty
     step = np.diff(common) == period_ns
     middle = np.flatnonzero(step[:-1] & step[1:]) + 1   # k with k-1 and k+1 recorded
-    if middle.size == 0:
-        return empty
     v = measured.values[measured_index]
     vs = safe.values[safe_index]
+    # A non-finite sample says nothing about the loop (verify reports it on its own): every
+    # triple that touches one is left out, so one NaN cannot poison the fit.
+    finite = np.isfinite(v).all(axis=1) & np.isfinite(vs).all(axis=1)
+    middle = middle[finite[middle - 1] & finite[middle] & finite[middle + 1]]
+    if middle.size == 0:
+        return empty
     before = (v[middle] - vs[middle]) - (v[middle - 1] - vs[middle - 1])     # a_k
     after = (v[middle + 1] - vs[middle]) - (v[middle] - vs[middle - 1])      # b_k
     energy = np.einsum('ij,ij->i', before, before)
