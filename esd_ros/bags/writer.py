@@ -44,6 +44,7 @@ from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, W
 from rosbags.rosbag2.storage_mcap import McapWriter
 from rosbags.typesys import Stores, get_typestore
 
+from esd_ros.contract.choices import parse_choice
 from esd_ros.contract.errors import EsdError
 
 BAG_FORMAT_VERSION: Final[Literal[9]] = 9
@@ -86,11 +87,7 @@ class Compression(enum.Enum):
         :return: the compression.
         :raises ValueError: naming the accepted values.
         """
-        try:
-            return cls(text)
-        except ValueError as err:
-            accepted = ', '.join(item.value for item in cls)
-            raise ValueError(f'compression must be one of {accepted}, got {text!r}') from err
+        return parse_choice(cls, text, 'compression')
 
 
 class BagPathError(EsdError, ValueError):

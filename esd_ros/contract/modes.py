@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import enum
 
+from esd_ros.contract.choices import parse_choice
+
 
 class RunMode(enum.Enum):
     LOCKSTEP = 'lockstep'  # simulated time: the plant steps when this tick's command arrived
@@ -18,8 +20,4 @@ class RunMode(enum.Enum):
         :return: the mode.
         :raises ValueError: naming the accepted values.
         """
-        try:
-            return cls(text)
-        except ValueError as err:
-            accepted = ', '.join(mode.value for mode in cls)
-            raise ValueError(f'mode must be one of {accepted}, got {text!r}') from err
+        return parse_choice(cls, text, 'mode')

@@ -64,6 +64,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sparse
 
+from esd_ros.contract.choices import parse_choice
 from esd_ros.core.qp_exact import QpStatus, solve_validated
 
 try:
@@ -157,13 +158,7 @@ class SolverKind(enum.Enum):
         :return: The kind.
         :raises ValueError: Naming the accepted values.
         """
-        if isinstance(value, cls):
-            return value
-        try:
-            return cls(value)
-        except ValueError as err:
-            accepted = ', '.join(kind.value for kind in cls)
-            raise ValueError(f'solver must be one of {accepted}, got {value!r}') from err
+        return parse_choice(cls, value, 'solver')
 
 
 # A backend as the filter reports it: the kind of a built-in, the name of any other backend.

@@ -15,6 +15,8 @@ from typing import TextIO
 from rclpy.context import Context
 from rclpy.executors import Executor, SingleThreadedExecutor
 
+from esd_ros.contract.choices import parse_choice
+
 
 class ExecutorKind(enum.Enum):
     EVENTS = 'events'
@@ -29,11 +31,7 @@ class ExecutorKind(enum.Enum):
         :return: the kind.
         :raises ValueError: naming the accepted values.
         """
-        try:
-            return cls(text)
-        except ValueError as err:
-            accepted = ', '.join(kind.value for kind in cls)
-            raise ValueError(f'executor must be one of {accepted}, got {text!r}') from err
+        return parse_choice(cls, text, 'executor')
 
 
 def make_executor(kind: ExecutorKind, *, context: Context | None = None) -> Executor:
