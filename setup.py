@@ -13,6 +13,8 @@ PACKAGE_NAME = 'esd_ros'
 # and pip must not install a second copy beside it.
 ROS_WHEELS = [
     'ros-rclpy>=9.1,<10',
+    'ros-builtin-interfaces>=2.3,<3',
+    'ros-rcl-interfaces>=2.3,<3',
     'ros-rmw-fastrtps-cpp>=9.3,<10',
     'ros-std-msgs>=5.5,<6',
     'ros-geometry-msgs>=5.5,<6',
@@ -39,6 +41,10 @@ def _node_console_scripts() -> list[str]:
 
 
 
+# A shell launcher that runs <prefix>/lib/esd_ros/esd (scripts/esd says why).
+LAUNCHER = 'scripts/esd'
+
+
 def _share(*parts: str) -> str:
     return os.path.join('share', PACKAGE_NAME, *parts)
 
@@ -54,6 +60,9 @@ setup(
         (_share('config', 'scenarios'), glob('config/scenarios/*.yaml')),
         (_share('urdf'), glob('urdf/*.urdf')),
         (_share('launch'), glob('launch/*.launch.py')),
+        # `esd` on PATH in a colcon install: setup.cfg puts the console scripts in lib/esd_ros
+        # (for `ros2 run`), and colcon's setup.bash adds <prefix>/bin to PATH, not lib/esd_ros.
+        ('bin', [LAUNCHER]),
     ],
     python_requires='>=3.10',
     install_requires=[
@@ -63,6 +72,9 @@ setup(
         'osqp>=1.0,<2',
         'rosbags>=0.11.9,<0.12',
         'mcap>=1.2,<2',
+        # esd_ros/bags/reader.py decompresses MCAP chunks itself (mcap requires both as well)
+        'zstandard>=0.21',
+        'lz4>=4.0',
         'PyYAML>=6.0,<7',
         'pydantic>=2.6,<3',
         'matplotlib>=3.7,<4',
@@ -76,11 +88,15 @@ setup(
             'jsonschema>=4.18',
             'pin>=3.0',
             'ruff>=0.6',
-            # test/test_wheel.py: build the wheel offline, and a colcon workspace build
+            # test/test_wheel.py: build the wheel offline, and a colcon workspace build whose
+            # install/setup.bash (colcon-bash) puts esd on PATH
             'wheel>=0.40',
             'colcon-core>=0.15',
             'colcon-python-setup-py>=0.2.8',
             'colcon-ros>=0.4',
+            'colcon-bash>=0.5',
+            # test/test_package.py: package.xml parsed as rosdep and colcon read it
+            'catkin_pkg>=1.0',
             # test/test_layers.py: the layers contract (.importlinter)
             'import-linter>=2.0',
             # test/test_typing.py: mypy over the package (pinned to a minor: a newer mypy may

@@ -7,7 +7,9 @@
 # endoscope_plant 0.0 -> planner 0.25 -> safety_filter 0.5 -> velocity_controller 0.75 -> plant.
 # Runtime-settable (`ros2 param set`, checked by an on-set callback, used from the next tick):
 # planner kp, safety_filter alpha, velocity_controller kd, every diagnostics_period.
-planner:
+# Blocks are keyed `/**/<node>` so they apply in any namespace (`-r __ns:=/arm1`, `esd launch
+# --namespace`, PushRosNamespace): rcl matches a key against the fully qualified node name.
+/**/planner:
   ros__parameters:
     scenario: scenario3         # file path or bundled name (scenario1..scenario4)
     kp: 2.0                     # 1/s, position feedback of the desired velocity (runtime)
@@ -19,7 +21,7 @@ planner:
     trail_points: 600           # tip trail length on /markers
     diagnostics_period: 1.0     # s between /diagnostics reports
 
-safety_filter:
+/**/safety_filter:
   ros__parameters:
     scenario: scenario3         # the filter loads its safe set from the file itself
     # alpha: 0.4                # 1/s, CBF gain (runtime, <= 15.9 at 1 kHz); default: scenario's
@@ -34,7 +36,7 @@ safety_filter:
     input_timeout: 0.05         # s, an older /ee_pose or /desired_twist: zero velocity
     diagnostics_period: 1.0     # s
 
-velocity_controller:
+/**/velocity_controller:
   ros__parameters:
     # kd: [0.2, 4.5e-5, 1.2e-5] # N s/m, N m s/rad, N m s/rad (runtime; default: these, scaled
     #                           # down below 455 Hz for stability; bounds.py check_gains)
@@ -45,7 +47,7 @@ velocity_controller:
     latency_trace: ''           # CSV of every command sent, with its state's stamp ('' = off)
     diagnostics_period: 1.0     # s
 
-endoscope_plant:
+/**/endoscope_plant:
   ros__parameters:
     scenario: scenario3         # the tip starts at the scenario's `start`
     mode: realtime              # realtime (timer) or lockstep (steps on each command)
@@ -59,7 +61,7 @@ endoscope_plant:
     latency_trace: ''           # CSV of every command received, with its arrival ('' = off)
     diagnostics_period: 1.0     # s
 
-recorder:
+/**/recorder:
   ros__parameters:
     bag: ''                     # output directory, required (must not exist)
     compression: none           # none or zstd (MCAP chunk compression)

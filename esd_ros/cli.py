@@ -11,6 +11,8 @@ import argparse
 from collections.abc import Sequence
 
 from esd_ros.commands import register_all
+from esd_ros.commands.common import EXIT_BAD_INPUT, error
+from esd_ros.core.resources import ShareDirectoryError
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -31,7 +33,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     :return: the exit status.
     """
     args = build_parser().parse_args(argv)
-    return args.handler(args)
+    try:
+        return args.handler(args)
+    except ShareDirectoryError as err:
+        # An install without its data files: say where it looked, not a traceback.
+        error(str(err))
+        return EXIT_BAD_INPUT
 
 
 if __name__ == '__main__':

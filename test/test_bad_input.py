@@ -240,7 +240,7 @@ def test_a_node_refusing_after_the_check_is_bad_input_and_leaves_no_bag(
     tmp_path: Path, workdir: Path, capsys: pytest.CaptureFixture[str],
     monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """Map an exception while the graph is built (the recorder's bag open) to exit 2, no bag."""
+    """Map an exception while the graph is built (the recorder built) to exit 2, no bag."""
     from rclpy.exceptions import InvalidParameterValueException
 
     import esd_ros.ros.nodes.planner as planner_module
@@ -249,7 +249,7 @@ def test_a_node_refusing_after_the_check_is_bad_input_and_leaves_no_bag(
 
     class RefusingPlanner(planner_module.PlannerNode):
         def __init__(self, **_: object) -> None:  # noqa: D107 - refuses before Node.__init__
-            opened.extend(_tree(workdir))   # the recorder, built first, has opened its bag
+            opened.extend(_tree(workdir))   # the recorder is built first (its bag not yet)
             raise InvalidParameterValueException('duration', 1e9, 'out of range\nsecond line')
 
     # The graph builds each node from the registry's module and class name.
@@ -257,8 +257,9 @@ def test_a_node_refusing_after_the_check_is_bad_input_and_leaves_no_bag(
     line = _refused(capsys, ['scenario1', '--duration', '0.1'])
     assert 'a node refused the run before it started: InvalidParameterValueException' in line
     assert 'out of range second line' in line
-    assert any(path.startswith('bags/scenario1-') for path in opened), opened
-    assert _tree(workdir) == []   # the bag the recorder opened, and bags/, are gone
+    # The recorder creates its bag with the first message: none while the graph is built.
+    assert not any(path.startswith('bags/scenario1-') for path in opened), opened
+    assert _tree(workdir) == []   # and bags/, made for it, is gone
 
 
 def test_a_launched_node_refusing_before_the_run_is_bad_input(

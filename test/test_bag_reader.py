@@ -391,3 +391,24 @@ def test_an_empty_file_is_named(tmp_path: Path) -> None:
     (tmp_path / 'empty.mcap').write_bytes(b'')
     with pytest.raises(BagReadError, match='empty.mcap: empty file'):
         BagReader(tmp_path / 'empty.mcap').read()
+
+
+def test_ros2idl_schema_in_rosbag2s_concatenated_form(tmp_path: Path) -> None:
+    """Decode a type the typestore lacks from an IDL schema as rosbag2 writes it (concatenated)."""
+    separator = '=' * 80 + '\n'
+    idl = (f'{separator}IDL: test_msgs/msg/Sample\n'
+           'module test_msgs { module msg { struct Sample { double value; }; }; };\n'
+           f'{separator}IDL: test_msgs/msg/Other\n'
+           'module test_msgs { module msg { struct Other { int32 count; }; }; };\n')
+    path = tmp_path / 'idl.mcap'
+    with open(path, 'wb') as stream:
+        writer = McapWriter(stream)
+        writer.start(profile='ros2', library='test')
+        schema = writer.register_schema('test_msgs/msg/Sample', 'ros2idl', idl.encode())
+        channel = writer.register_channel('/sample', 'cdr', schema)
+        # CDR little endian: the header, then the double at offset 0 of the body.
+        writer.add_message(channel, 0, b'\x00\x01\x00\x00' + np.float64(2.5).tobytes(), 0)
+        writer.finish()
+    contents = BagReader(path).read()
+    message = contents.deserialize('/sample', contents.topics['/sample'].data[0])
+    assert message.value == 2.5

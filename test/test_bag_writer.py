@@ -12,6 +12,7 @@ from mcap.stream_reader import CRCValidationError, StreamReader
 import pytest
 from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
+import yaml
 import zstandard
 
 from esd_ros.bags.writer import BAG_FORMAT_VERSION, BagWriter, Compression, _rosbag_qos
@@ -142,3 +143,74 @@ def test_chunk_and_data_section_crcs_are_written(tmp_path: Path,
         path.write_bytes(bytes(damaged))
         with path.open('rb') as stream, pytest.raises(CRCValidationError):
             list(StreamReader(stream, validate_crcs=True).records)
+
+
+def test_every_offered_profile_is_written_with_every_policy(tmp_path: Path) -> None:
+    """Write one profile per publisher, each policy as rosbag2 writes it, channel = metadata."""
+    from rclpy.duration import Duration
+    from rclpy.qos import (
+        DurabilityPolicy,
+        HistoryPolicy,
+        LivelinessPolicy,
+        QoSProfile,
+        ReliabilityPolicy,
+    )
+
+    # As the ROS graph reports a publisher (history UNKNOWN, depth 0), and as a node builds one
+    # (durations 0: unspecified, i.e. infinite).
+    announced = QoSProfile(history=HistoryPolicy.UNKNOWN, depth=0,
+                           reliability=ReliabilityPolicy.BEST_EFFORT,
+                           durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                           deadline=Duration(seconds=0.25), lifespan=Duration(seconds=3),
+                           liveliness=LivelinessPolicy.MANUAL_BY_TOPIC,
+                           liveliness_lease_duration=Duration(nanoseconds=1500))
+    built = topic_qos(RECORDED_TOPICS[0].name)
+    writer = BagWriter(tmp_path / 'bag', flush_period_s=LONG_PERIOD_S)
+    writer.add_topic('/x', 'std_msgs/msg/String', [announced, built])
+    writer.close()
+    info = yaml.safe_load((tmp_path / 'bag' / 'metadata.yaml').read_text())
+    profiles = info['rosbag2_bagfile_information']['topics_with_message_count'][0][
+        'topic_metadata']['offered_qos_profiles']
+    infinite = {'sec': 9223372036, 'nsec': 854775807}
+    assert profiles == [
+        {'history': 'unknown', 'depth': 0, 'reliability': 'best_effort',
+         'durability': 'transient_local', 'deadline': {'sec': 0, 'nsec': 250_000_000},
+         'lifespan': {'sec': 3, 'nsec': 0}, 'liveliness': 'manual_by_topic',
+         'liveliness_lease_duration': {'sec': 0, 'nsec': 1500},
+         'avoid_ros_namespace_conventions': False},
+        {'history': 'keep_last', 'depth': built.depth, 'reliability': 'reliable',
+         'durability': built.durability.name.lower(), 'deadline': infinite,
+         'lifespan': infinite, 'liveliness': 'system_default',
+         'liveliness_lease_duration': infinite, 'avoid_ros_namespace_conventions': False},
+    ]
+    with (tmp_path / 'bag' / 'bag.mcap').open('rb') as stream:
+        (channel,) = make_reader(stream).get_summary().channels.values()
+    assert yaml.safe_load(channel.metadata['offered_qos_profiles']) == profiles
+
+
+def test_flush_hands_everything_to_the_os(tmp_path: Path) -> None:
+    """Make every message written so far readable from the file before any close."""
+    from mcap.exceptions import McapError
+    from mcap.records import Message
+
+    writer = BagWriter(tmp_path / 'bag', flush_period_s=LONG_PERIOD_S, max_chunk_bytes=1 << 40)
+    connection = writer.add_topic('/x', 'std_msgs/msg/String', topic_qos(RECORDED_TOPICS[0].name))
+    for index in range(10):
+        writer.write(connection, index, b'\x00\x01\x00\x00\x02\x00\x00\x00a\x00')
+    mcap = tmp_path / 'bag' / 'bag.mcap'
+
+    def on_disk() -> int:
+        count = 0
+        with mcap.open('rb') as stream:
+            try:
+                for record in StreamReader(stream, emit_chunks=False).records:
+                    count += isinstance(record, Message)
+            except (McapError, EOFError):
+                pass   # no footer yet: everything before the end has been counted
+        return count
+
+    assert on_disk() == 0
+    writer.flush()
+    assert on_disk() == 10 and writer.flushes == 1
+    writer.close()
+    writer.flush()   # after the close: nothing to do

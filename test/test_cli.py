@@ -214,3 +214,16 @@ def test_schema_refuses_an_unwritable_output(
     assert captured.out == ''
     assert len(captured.err.splitlines()) == 1
     assert captured.err.startswith(f"esd: error: '{output}': cannot write the schema: ")
+
+
+def test_an_install_without_its_data_files_is_one_error_line(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], tmp_path: Path,
+) -> None:
+    """No config/ anywhere: exit 2 with where it looked, not a FileNotFoundError traceback."""
+    import esd_ros.core.resources as resources
+
+    monkeypatch.setattr(resources, '_candidates', lambda: [tmp_path / 'nowhere'])
+    assert esd_main(['sim', 'scenario1', '--duration', '0.1', '--bag', str(tmp_path / 'bag')]) == 2
+    err = capsys.readouterr().err
+    assert 'share directory not found' in err and str(tmp_path / 'nowhere') in err
+    assert 'Traceback' not in err and not (tmp_path / 'bag').exists()

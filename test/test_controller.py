@@ -10,6 +10,10 @@ from esd_ros.core.robot import EndoscopeRobot
 
 ROBOT = EndoscopeRobot()
 N_RANDOM = 200
+EPS = np.finfo(float).eps
+# Ulps of cond(J) |J^+| |e| that two solutions of J u = e (SVD, Cramer) may differ by: each is
+# backward stable with a small constant (measured worst here: 0.05 cond(J) eps |J^+| |e|).
+PINV_ULPS = 8.0
 STEP_DT = 1e-4  # s, small against the velocity loop's time constant (~1/130 s)
 # Joint ranges of the default limits.
 D1_RANGE = (-0.02, 0.06)
@@ -57,11 +61,16 @@ def test_effort_matches_the_control_law(kd):
         expected = expected_effort(kd, q, qd, xs)
         assert effort.shape == (3,)
         np.testing.assert_allclose(effort, expected, rtol=1e-9, atol=1e-12 * max(kd))
-        pinv = np.linalg.pinv(ROBOT.jacobian(q))
-        np.testing.assert_allclose(
-            effort, -np.asarray(kd) * (pinv @ (ROBOT.jacobian(q) @ qd - xs)),
-            rtol=1e-12, atol=1e-15 * max(kd),
-        )
+        jacobian = ROBOT.jacobian(q)
+        pinv = np.linalg.pinv(jacobian)
+        error = jacobian @ qd - xs
+        # LAPACK's SVD and Cramer's rule each solve J u = e to ~cond(J) eps |J^+| |e| (cond up
+        # to ~1e3 over the workspace): a bound in ulps of that, not of each component (the
+        # former rtol 1e-12 was 89 % used here; another CPU's kernels round differently).
+        rounding = (PINV_ULPS * np.linalg.cond(jacobian) * EPS * np.linalg.norm(pinv, 2)
+                    * np.linalg.norm(error))
+        reference = -np.asarray(kd) * (pinv @ error)
+        assert np.all(np.abs(effort - reference) <= np.asarray(kd) * rounding)
 
 
 def test_effort_is_linear_in_the_velocity_error():

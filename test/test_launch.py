@@ -33,11 +33,13 @@ from esd_ros.contract.topics import (
     ENDOSCOPE_PLANT,
     JOINT_COMMAND,
     JOINT_STATES,
+    PER_TICK_TOPICS,
     RECORDER,
     SAFETY_FILTER,
     SCENARIO,
     VELOCITY_CONTROLLER,
 )
+from esd_ros.core.resources import parameter_blocks
 from esd_ros.core.scenario import resolve_scenario_path
 from esd_ros.launch.launcher import (
     START_ORDER,
@@ -64,6 +66,10 @@ LOCKSTEP_DURATION_S = 0.5
 MIN_RECORDED_SHARE = 0.95      # the issue's bar: >= 95 % of the plant's ticks in the bag
 EXIT_DEADLINE_S = 60.0
 IN_PROCESS_DURATION_S = 1.0
+# Back-pressure: a lockstep run at 1 kHz whose recorder keeps 20 messages per topic.
+HOG_DURATION_S = 1.0
+HOG_RATE_HZ = 1000.0
+HOG_RECORDER_QUEUE = 20
 
 
 def _options(tmp_path: Path, mode: RunMode, duration: float, **kwargs: object) -> LaunchOptions:
@@ -83,7 +89,9 @@ def test_expected_endpoints_follow_the_contract() -> None:
     """Expect each started node's endpoints only; lockstep adds every sim-time /clock reader."""
     before_plant = expected_endpoints(START_ORDER[:-1], RunMode.REALTIME)
     assert before_plant[EE_POSE].publishers == ()     # the plant is not running yet
-    assert set(before_plant[EE_POSE].subscribers) == {'planner', 'safety_filter', RECORDER}
+    # A realtime recorder subscribes to measured state once the plant publishes it.
+    assert set(before_plant[EE_POSE].subscribers) == {'planner', 'safety_filter'}
+    assert RECORDER in expected_endpoints(START_ORDER, RunMode.REALTIME)[EE_POSE].subscribers
     assert before_plant[JOINT_COMMAND].publishers == (VELOCITY_CONTROLLER,)
     assert before_plant[JOINT_COMMAND].subscribers == (RECORDER,)
     everything = expected_endpoints(START_ORDER, RunMode.LOCKSTEP)
@@ -92,7 +100,8 @@ def test_expected_endpoints_follow_the_contract() -> None:
     assert sorted(everything[CLOCK].subscribers) == sorted(
         [*(set(CONTRACT_NODES) - {ENDOSCOPE_PLANT}), RECORDER])
     assert set(everything[JOINT_COMMAND].subscribers) == {ENDOSCOPE_PLANT, RECORDER}
-    assert expected_endpoints(START_ORDER, RunMode.REALTIME)[CLOCK].subscribers == (RECORDER,)
+    # Realtime runs on wall time: the plant advertises no /clock, and nobody waits for one.
+    assert CLOCK not in expected_endpoints(START_ORDER, RunMode.REALTIME)
 
 
 def test_commands_run_the_node_executables_with_the_params_file(tmp_path: Path) -> None:
@@ -103,7 +112,7 @@ def test_commands_run_the_node_executables_with_the_params_file(tmp_path: Path) 
         assert Path(command[0]) == find_executable(name)
         assert Path(command[0]).name == name
         params_file = Path(command[command.index('--params-file') + 1])
-        assert name in yaml.safe_load(params_file.read_text())
+        assert name in parameter_blocks(yaml.safe_load(params_file.read_text()))
         overrides = {command[i + 1].split(':=')[0] for i, arg in enumerate(command) if arg == '-p'}
         assert overrides == set(node_parameters(name, options))
     assert node_parameters(SAFETY_FILTER, options) == {
@@ -135,11 +144,41 @@ def test_lockstep_run_records_every_tick_and_leaves_no_process(tmp_path: Path) -
     assert report.safe
     states = round(LOCKSTEP_DURATION_S * REALTIME_RATE_HZ) + 1     # tick 0 .. the final tick
     for topic in (JOINT_STATES, EE_POSE, JOINT_COMMAND):
-        recorded = report.message_counts[topic]
-        assert MIN_RECORDED_SHARE * states <= recorded <= states, (topic, recorded, states)
+        assert report.message_counts[topic] == states, (topic, report.message_counts[topic])
     assert set(path.name for path in result.log_dir.iterdir()) == {
         f'{name}.log' for name in START_ORDER
     }
+
+
+def test_lockstep_beside_a_cpu_hog_loses_no_message(tmp_path: Path) -> None:
+    """
+    A slow recorder holds a lockstep loop back instead of losing messages (back-pressure).
+
+    The recorder's queues are cut to 20 messages and a CPU hog competes with it: without the
+    recorder's grants the loop runs hundreds of ticks ahead of it and its keep-last queues drop
+    the oldest. With them every message of every tick is in the bag, and every node's final
+    report says the bag lacks nothing it sent.
+    """
+    hog = subprocess.Popen([sys.executable, '-c', 'while True: pass'])
+    try:
+        options = LaunchOptions(
+            scenario=SCENARIO_FILE, bag=tmp_path / 'bag', mode=RunMode.LOCKSTEP,
+            duration=HOG_DURATION_S, rate_hz=HOG_RATE_HZ,
+            node_parameters={RECORDER: {'queue_depth': HOG_RECORDER_QUEUE}})
+        output = io.StringIO()
+        result = Launcher(options, output=output).run()
+    finally:
+        hog.kill()
+        hog.communicate()
+    assert result.returncodes == {name: 0 for name in START_ORDER}, output.getvalue()
+    report = verify_bag(result.bag)
+    ticks = round(HOG_DURATION_S * HOG_RATE_HZ) + 1
+    for topic in PER_TICK_TOPICS:
+        assert report.message_counts[topic] == ticks, (topic, report.message_counts[topic])
+    completeness = report.completeness
+    assert completeness is not None and not completeness.losses, completeness.losses
+    assert set(PER_TICK_TOPICS) <= set(completeness.accounted_topics)
+    assert not completeness.unaccounted_nodes
 
 
 def test_realtime_run_records_the_plant_ticks_and_verifies_safe(tmp_path: Path) -> None:
@@ -292,6 +331,10 @@ def test_ctrl_c_of_esd_launch_stops_every_node_and_closes_the_bag(tmp_path: Path
     _assert_all_gone(pids)
     assert 'verdict: INCOMPLETE' in output
     assert (bag / 'metadata.yaml').is_file()
+    # A clean stop, in the launcher and in every node's log: no traceback, no FATAL line.
+    logs = ''.join(path.read_text() for path in (tmp_path / 'bag-logs').glob('*.log'))
+    for text in (output, logs):
+        assert not any(word in text for word in ('Traceback', 'FATAL', 'Exception in')), text
 
 
 def test_bad_input_is_rejected_before_any_process_starts(tmp_path: Path) -> None:
@@ -323,9 +366,12 @@ def _stub_modules(share: Path) -> dict[str, types.ModuleType]:
         'launch.actions': ['DeclareLaunchArgument', 'EmitEvent', 'RegisterEventHandler'],
         'launch.event_handlers': ['OnProcessExit'],
         'launch.events': ['Shutdown'],
+        'launch.events.process': ['ProcessExited'],
+        'launch.launch_context': ['LaunchContext'],
         'launch.substitutions': ['LaunchConfiguration', 'PythonExpression'],
         'launch_ros': [],
         'launch_ros.actions': ['Node'],
+        'launch_ros.parameter_descriptions': ['ParameterValue'],
         'ament_index_python': [],
     }.items():
         module = types.ModuleType(name)
@@ -354,15 +400,25 @@ def test_launch_file_names_existing_executables_and_parameter_files(
     assert [node.kwargs['executable'] for node in nodes] == list(START_ORDER)
     arguments = {action.args[0] for action in actions
                  if type(action).__name__ == 'DeclareLaunchArgument'}
-    assert arguments == {'scenario', 'mode', 'rate_hz', 'bag'}
+    assert arguments == {'scenario', 'mode', 'rate_hz', 'namespace', 'bag'}
     lockstep = _options(Path('bag'), RunMode.LOCKSTEP, 1.0)
     for node in nodes:
         name = node.kwargs['executable']
         assert node.kwargs['package'] == 'esd_ros' and node.kwargs['name'] == name
         assert find_executable(name).is_file()
         params_file, overrides = node.kwargs['parameters']
-        params = yaml.safe_load(Path(params_file).read_text())
+        params = parameter_blocks(yaml.safe_load(Path(params_file).read_text()))
         assert name in params, f'{params_file} has no block for {name}'
         # The same parameters as esd launch gives the node (lockstep, no duration override).
         assert set(overrides) == set(node_parameters(name, lockstep)) - {'duration'}
-    assert any(type(action).__name__ == 'RegisterEventHandler' for action in actions)
+        # Typed: `rate_hz:=250` reaches the node as a double.
+        rate = overrides.get('rate_hz')
+        assert rate is None or rate.kwargs['value_type'] is float
+        assert node.kwargs['remappings'] == [('/clock', 'clock')]
+    handlers = [action for action in actions if type(action).__name__ == 'RegisterEventHandler']
+    assert len(handlers) == 1 + len(nodes)   # the plant ends the launch; any failure fails it
+    # A node that exits non-zero makes the launch raise (ros2 launch then exits 1, not 0).
+    failed = types.SimpleNamespace(returncode=2, action=types.SimpleNamespace(name='planner'))
+    with pytest.raises(launch_file.NodeFailedError, match='planner exited with status 2'):
+        launch_file._fail_on_error(failed, None)
+    assert launch_file._fail_on_error(types.SimpleNamespace(returncode=0), None) == []

@@ -141,8 +141,10 @@ def test_plant_state_is_the_public_kinematics():
         assert state.tip_position.tolist() == robot.forward_kinematics(q).tolist()
         assert state.tip_quaternion == robot.tip_quaternion(q)
         assert state.tip_angular_velocity.tolist() == tip_angular_velocity(q, qd).tolist()
-        np.testing.assert_allclose(state.tip_velocity, robot.jacobian(q) @ qd,
-                                   rtol=1e-14, atol=1e-18)
+        # J qd through BLAS (kernels differ by CPU) vs the plant's: 8 ulps of sum |J_ij qd_j|,
+        # what a 3-term dot may round by in either order (a component may cancel to ~0).
+        np.testing.assert_allclose(state.tip_velocity, robot.jacobian(q) @ qd, rtol=0, atol=(
+            8 * np.finfo(float).eps * np.max(np.abs(robot.jacobian(q)) @ np.abs(qd))))
         effort = rng.uniform(-1.0, 1.0, 3) * (1e-3, 1e-5, 1e-5)
         expected_q, expected_qd = robot.step(q, qd, effort, DT)
         after = plant.step(effort)

@@ -433,3 +433,18 @@ def test_log_throttle_lets_one_message_through_per_period() -> None:
     while not throttle.due():
         assert time.monotonic() < deadline, 'the throttle never opened again'
     assert not throttle.due()
+
+
+@pytest.mark.parametrize('mode', [RunMode.REALTIME, RunMode.LOCKSTEP])
+def test_plant_advertises_clock_only_in_lockstep(context, mode: RunMode) -> None:
+    """A realtime plant runs on wall time: no /clock publisher for tools to wait on."""
+    plant = EndoscopePlantNode(context=context, parameter_overrides=[
+        Parameter('scenario', value='scenario1'), Parameter('mode', value=mode.value),
+        Parameter('autostart', value=False)])
+    try:
+        advertised = dict(plant.get_publisher_names_and_types_by_node(
+            plant.get_name(), plant.get_namespace()))
+        assert ('/clock' in advertised) is (mode is RunMode.LOCKSTEP)
+        assert ('/clock' in plant.publishers_by_topic) is (mode is RunMode.LOCKSTEP)
+    finally:
+        plant.destroy_node()

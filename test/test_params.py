@@ -30,6 +30,7 @@ from esd_ros.contract.modes import RunMode
 from esd_ros.contract.registry import NODE_NAMES, RunParameter
 from esd_ros.contract.registry import NODES as NODE_SPECS
 from esd_ros.contract.topics import RECORDER, SAFE_TWIST
+from esd_ros.core.resources import parameter_blocks
 from esd_ros.ros.executors import ExecutorKind, make_executor
 from esd_ros.ros.nodes.endoscope_plant import EndoscopePlantNode
 from esd_ros.ros.nodes.planner import PlannerNode
@@ -159,6 +160,8 @@ def test_parameter_service_applies_and_refuses(context) -> None:
         while not client.services_are_ready():
             assert time.monotonic() < deadline, 'parameter services not discovered'
             executor.spin_once(timeout_sec=0.05)
+        assert call(1).successful     # `ros2 param set /safety_filter alpha 1`: an INTEGER
+        assert node.alpha == 1.0
         assert call(0.9).successful
         assert node.alpha == 0.9
         refused = call(-3.0)
@@ -172,13 +175,11 @@ def test_parameter_service_applies_and_refuses(context) -> None:
         executor.shutdown()
 
 
-def _values(block: dict) -> dict:
-    return block['ros__parameters']
 
 
 def test_params_file_has_one_block_per_registered_node() -> None:
     """config/params.yaml configures exactly the registry's nodes: none missing, none unknown."""
-    blocks = yaml.safe_load(PARAMS_FILE.read_text(encoding='utf-8'))
+    blocks = parameter_blocks(yaml.safe_load(PARAMS_FILE.read_text(encoding='utf-8')))
     assert sorted(blocks) == sorted(NODE_NAMES)
 
 
@@ -186,7 +187,7 @@ def test_params_file_has_one_block_per_registered_node() -> None:
 def test_params_file_configures_each_node(name: str, tmp_path) -> None:
     """Start each registered node from config/params.yaml: every key is a parameter it has."""
     spec = next(spec for spec in NODE_SPECS if spec.name == name)
-    expected = _values(yaml.safe_load(PARAMS_FILE.read_text(encoding='utf-8'))[name])
+    expected = parameter_blocks(yaml.safe_load(PARAMS_FILE.read_text(encoding='utf-8')))[name]
     overrides = ['-p', 'autostart:=false']
     if spec.takes(RunParameter.SCENARIO):
         overrides += ['-p', 'scenario:=scenario1']

@@ -70,11 +70,13 @@ def test_circle_basis_is_right_handed_and_starts_at_projected_x(normal):
     """Return e1 = projected +x (or +y), e2 = n x e1, n the unit normal."""
     e1, e2, n = circle_basis(normal)
     unit = np.asarray(normal) / np.linalg.norm(normal)
-    np.testing.assert_allclose(n, unit, atol=1e-15)
-    np.testing.assert_allclose(e1, expected_e1(normal), atol=1e-15)
-    np.testing.assert_allclose(e2, np.cross(unit, e1), atol=1e-15)
+    # Unit vectors normalised with np.linalg.norm (BLAS nrm2, CPU-specific kernels): each entry
+    # rounds by a few ulps of 1 per evaluation, a product of two by twice that; 16 ulps.
+    np.testing.assert_allclose(n, unit, atol=16 * np.finfo(float).eps)
+    np.testing.assert_allclose(e1, expected_e1(normal), atol=16 * np.finfo(float).eps)
+    np.testing.assert_allclose(e2, np.cross(unit, e1), atol=16 * np.finfo(float).eps)
     basis = np.stack([e1, e2, n])
-    np.testing.assert_allclose(basis @ basis.T, np.eye(3), atol=1e-15)
+    np.testing.assert_allclose(basis @ basis.T, np.eye(3), atol=16 * np.finfo(float).eps)
     assert np.linalg.det(basis) == pytest.approx(1.0)
 
 
@@ -182,7 +184,9 @@ def test_marking_positions_reject_preserved_tumor():
 def test_marking_plane_normal():
     """Return the unit circle normal, or the best-fit normal of explicit points towards +z."""
     tilted = make_scenario([circle_tumor(5, normal=(0.0, 3.0, 4.0))]).tumors[0]
-    np.testing.assert_allclose(marking_plane_normal(tilted), [0.0, 0.6, 0.8], atol=1e-15)
+    # a unit vector through np.linalg.norm: 16 ulps of 1 (as in the circle basis test)
+    np.testing.assert_allclose(marking_plane_normal(tilted), [0.0, 0.6, 0.8],
+                               atol=16 * np.finfo(float).eps)
     # explicit points in the plane z = 0.03 + 0.5 x, listed clockwise seen from +z
     points = [[x, y, 0.03 + 0.5 * x] for x, y in
               [(0.004, 0.0), (0.0, -0.004), (-0.004, 0.0), (0.0, 0.004)]]

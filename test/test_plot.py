@@ -136,7 +136,10 @@ def test_dip_figure_projects_on_the_barriers_gradient(scenario4_run) -> None:  #
     offsets = scenario4_run.tip.values[[tip_at[int(safe.stamps_ns[k])] for k in near]] - center
     inward = -offsets / np.linalg.norm(offsets, axis=1, keepdims=True)
     expected = np.sum(inward * safe.values[near], axis=1) * MM_PER_M
-    np.testing.assert_allclose(safe_line.get_ydata(), expected, rtol=1e-12, atol=1e-15)
+    # a dot of a unit vector (np.linalg.norm, BLAS) with O(1) mm/s velocities may cancel to ~0:
+    # 16 ulps of the O(1) terms absolute, not ulps of the result
+    np.testing.assert_allclose(safe_line.get_ydata(), expected, rtol=1e-12,
+                               atol=16 * np.finfo(float).eps)
 
 
 def test_overlay_draws_one_path_per_bag(scenario4_run) -> None:  # noqa: ANN001

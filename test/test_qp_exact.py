@@ -33,7 +33,23 @@ from esd_ros.core.qp_exact import (
 FEASIBILITY_TOLERANCE = 1e-12  # m/s: a SOLVED answer satisfies every row to this (small speeds)
 FARKAS_TOLERANCE = 1e-9  # relative: |sum y_i g_i| of an infeasibility certificate
 SCALE = 1e-3  # m/s, the filter's velocity scale
-REFERENCE_ROUNDING = 1e-14  # m/s: the brute-force reference's error on O(1) hand-made problems
+# The brute-force reference solves its KKT system K [v; lam] = r with LAPACK's lstsq (SVD):
+# backward stable, so each component is within ~cond(K) eps |r| of the exact answer, and the
+# last bits depend on the CPU's kernels (1.08e-15 here on a problem exact in 1e-16). Bound the
+# difference to this many units of cond(K) eps max|r| (measured here: 0.33 of one unit).
+REFERENCE_ULPS = 16.0
+
+
+def reference_rounding(desired, bounds, active_gradients):
+    """Bound lstsq's error on the KKT system of the active rows (REFERENCE_ULPS says why)."""
+    size = len(active_gradients)
+    kkt = np.zeros((3 + size, 3 + size))
+    kkt[:3, :3] = np.eye(3)
+    kkt[:3, 3:] = -active_gradients.T
+    kkt[3:, :3] = active_gradients
+    # |r| <= the largest of the desired velocity and the bounds (r = [v_d; b_active])
+    right_side = max(np.max(np.abs(desired)), np.max(np.abs(bounds)))
+    return REFERENCE_ULPS * np.linalg.cond(kkt) * np.finfo(float).eps * right_side
 
 
 def residuals(velocity, bounds, gradients):
@@ -238,9 +254,9 @@ def test_a_row_dropped_on_the_way():
     assert sorted(solution.active_rows) == [0, 1]
     np.testing.assert_allclose(solution.velocity, [0.0, 0.0, -0.3], rtol=0, atol=1e-15)
     np.testing.assert_allclose(sorted(solution.multipliers), [0.4, 1.6], rtol=1e-14)
-    # The reference's lstsq carries its own rounding (1.1e-15 here with OpenBLAS 0.3.31).
     reference = brute_force_qp(desired, -bounds, gradients, np.ones(4, bool), 1.0)
-    assert np.max(np.abs(np.array(solution.velocity) - reference)) <= REFERENCE_ROUNDING
+    assert np.max(np.abs(np.array(solution.velocity) - reference)) <= reference_rounding(
+        desired, bounds, gradients[sorted(solution.active_rows)])
 
 
 def test_feasible_desired_is_returned_exactly():

@@ -70,8 +70,10 @@ def test_values_and_gradients_by_hand():
     )
     values, gradients = safe_set.evaluate([0.03, 0.04, 0.0])  # 0.05 m from a, 0.01 m from b
     np.testing.assert_allclose(values, [0.04, 0.01, 0.008], rtol=0, atol=1e-15)
+    # unit gradients (x - P) / |x - P| through np.linalg.norm (BLAS): 16 ulps of 1
     np.testing.assert_allclose(
-        gradients, [[0.6, 0.8, 0.0], [-0.6, -0.8, 0.0], [0.0, 0.0, -1.0]], rtol=0, atol=1e-15
+        gradients, [[0.6, 0.8, 0.0], [-0.6, -0.8, 0.0], [0.0, 0.0, -1.0]], rtol=0,
+        atol=16 * np.finfo(float).eps,
     )
     assert values.shape == (3,) and gradients.shape == (3, 3)
     assert values.dtype == np.float64 and gradients.dtype == np.float64
@@ -105,7 +107,8 @@ def test_gradient_is_zero_at_the_centre():
     assert np.array_equal(gradients[0], np.zeros(3))
     assert np.array_equal(gradients[1], np.zeros(3))
     assert np.all(np.isfinite(gradients))
-    np.testing.assert_allclose(np.linalg.norm(gradients[2]), 1.0, rtol=1e-15)
+    # the norm of a normalised vector, both through BLAS nrm2: 16 ulps of 1
+    np.testing.assert_allclose(np.linalg.norm(gradients[2]), 1.0, rtol=16 * np.finfo(float).eps)
 
 
 @settings(max_examples=EXAMPLES, deadline=None)

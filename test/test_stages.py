@@ -21,6 +21,7 @@ from esd_ros.contract.registry import (
     MissingLink,
     expected_endpoints,
     missing_links,
+    node_spec,
 )
 from esd_ros.contract.topics import (
     CLOCK,
@@ -35,6 +36,8 @@ from esd_ros.contract.topics import (
     SAFETY_FILTER,
     TOPICS,
     VELOCITY_CONTROLLER,
+    QosClass,
+    topic_spec,
 )
 from esd_ros.core.cbf_filter import CbfSafetyFilter, SolverKind
 from esd_ros.core.controller import DEFAULT_KD, VelocityController
@@ -284,7 +287,14 @@ def test_expected_endpoints_are_the_launchers() -> None:
         for mode in RunMode:
             readers = ([name for name in started if name != ENDOSCOPE_PLANT]
                        if mode is RunMode.LOCKSTEP else [])
-            ours = expected_endpoints(started, clock_readers=readers)
+            recorded = None
+            if mode is RunMode.REALTIME and RECORDER in started:
+                # Measured state is recorded once its publisher (the plant) is there.
+                recorded = [topic for topic in node_spec(RECORDER).inputs
+                            if topic_spec(topic).qos_class is not QosClass.STATE
+                            or ENDOSCOPE_PLANT in started]
+            ours = expected_endpoints(started, recorded=recorded, clock_readers=readers,
+                                      sim_clock=mode is RunMode.LOCKSTEP)
             assert launcher_endpoints(started, mode) == ours, (started, mode)
 
 

@@ -470,8 +470,11 @@ def test_json_has_every_section(tmp_path: Path, capsys: pytest.CaptureFixture[st
         'conservatism', 'completeness', 'warnings', 'safe', 'verdict', 'truncated',
         'disturbance', 'disturbance_torque_bound', 'exit_code', 'reasons', 'findings',
         'sample_check', 'coverage', 'task', 'integrity', 'scenario_candidates',
-        'parameter_changes', 'faults',
+        'parameter_changes', 'faults', 'namespace',
     }
+    assert verdict['namespace'] is None   # a root-namespace graph
+    assert {'accounted_topics', 'losses', 'unaccounted_nodes'} <= set(verdict['completeness'])
+    assert verdict['completeness']['losses'] == []
     assert set(verdict['coverage']) >= {'claimed_duration', 'first_time', 'last_time',
                                         'largest_gap', 'problems', 'complete'}
     assert set(verdict['integrity']) >= {'chunks', 'chunks_with_crc', 'problems'}

@@ -21,6 +21,7 @@ import rclpy
 from rclpy.context import Context
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.qos import QoSProfile, qos_profile_sensor_data
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
@@ -65,10 +66,11 @@ class Source(Node):
     """Publishes one topic at RATE_HZ from a message factory of the node-clock time."""
 
     def __init__(self, context: Context, message_type: type, topic: str,
-                 *makers: Callable[[object, int], None]) -> None:
+                 *makers: Callable[[object, int], None], qos: QoSProfile | None = None) -> None:
         # Named as the topic's registry publisher: the subscriber refuses any other sender.
         super().__init__(TOPICS[topic].publisher, context=context)
-        self._publisher = self.create_publisher(message_type, topic, topic_qos(topic))
+        self._publisher = self.create_publisher(message_type, topic,
+                                                topic_qos(topic) if qos is None else qos)
         self._msg = message_type()
         self._makers = makers
         self._ticks = 0
@@ -199,15 +201,16 @@ def test_filter_publishes_zero_velocity_while_an_input_is_stale(graph, stopped: 
 
 
 def test_filter_rejects_a_realtime_input_from_the_future_or_the_wrong_frame(graph) -> None:
-    """Hold zero velocity (INVALID_INPUT) on a pose stamped 5 ms ahead or in another frame."""
+    """Hold zero velocity (INVALID_INPUT) on a pose stamped 30 ms ahead or in another frame."""
     context, add, spin_until = graph
     node = add(SafetyFilterNode(context=context, parameter_overrides=[
         Parameter('scenario', value='scenario1'), *REALTIME]))
     add(_twist_source(context, DESIRED_TWIST))
-    # 5 ms ahead: more than the 2 ms skew allowed, less than the 50 ms timeout (a stamp up to
-    # the timeout ahead used to be accepted, doubling the watchdog's window).
+    # 30 ms ahead: more than the 2 ms skew allowed, less than the 50 ms timeout (a stamp up to
+    # the timeout ahead used to be accepted, doubling the watchdog's window). Judged on
+    # arrival: a loaded machine that delivers a message 28 ms late would legitimately accept it.
     add(Source(context, PoseStamped, EE_POSE,
-               lambda msg, now: (fill_pose(msg, now + 5_000_000, SAFE_POSITION,
+               lambda msg, now: (fill_pose(msg, now + 30_000_000, SAFE_POSITION,
                                            (0.0, 0.0, 0.0, 1.0)),
                                  setattr(msg.header, 'frame_id', 'base_link')),
                lambda msg, now: (fill_pose(msg, now, SAFE_POSITION, (0.0, 0.0, 0.0, 1.0)),
@@ -221,14 +224,30 @@ def test_filter_rejects_a_realtime_input_from_the_future_or_the_wrong_frame(grap
     assert node._status_counts[FilterNodeStatus.INVALID_INPUT] > 0
 
 
-def _joint_state_source(context: Context) -> Source:
+def _joint_state_source(context: Context, qos: QoSProfile | None = None) -> Source:
     def make(msg: JointState, now: int) -> None:
         msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(now, 1_000_000_000)
         msg.name = list(JOINT_NAMES)
         msg.position = MOVING_POSITION
         msg.velocity = MOVING_VELOCITY
 
-    return Source(context, JointState, JOINT_STATES, make)
+    return Source(context, JointState, JOINT_STATES, make, qos=qos)
+
+
+def test_a_best_effort_joint_state_publisher_drives_the_controller(graph) -> None:
+    """A driver's best-effort /joint_states (sensor-data QoS) drives the controller."""
+    context, add, spin_until = graph
+    controller = add(VelocityControllerNode(context=context, parameter_overrides=REALTIME))
+    add(_twist_source(context, SAFE_TWIST, (0.0, 0.0, 0.0)))
+    driver = add(_joint_state_source(context, qos=qos_profile_sensor_data))
+    probe = add(Probe(context, Float64MultiArray, JOINT_COMMAND,
+                      lambda msg: tuple(msg.data), stamped=False))
+    # Damping the driver's reported motion needs its state: without it nothing is sent.
+    spin_until(lambda: sum(value[0] < 0.0 for _, value in probe.samples) >= 10,
+               'the controller damps the motion the best-effort driver reports')
+    publishers = controller.get_publishers_info_by_topic(JOINT_STATES)
+    assert [info.node_name for info in publishers] == [driver.get_name()]
+    assert controller._rejections.total == 0
 
 
 def test_controller_brakes_while_the_safe_twist_is_stale(graph) -> None:

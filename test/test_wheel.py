@@ -24,7 +24,7 @@ from esd_ros.launch.launcher import START_ORDER
 PACKAGE = 'esd_ros'
 VERSION = metadata.version(PACKAGE)
 SOURCES = ('setup.py', 'setup.cfg', 'package.xml', 'resource', 'config', 'launch', 'urdf',
-           PACKAGE)
+           'scripts', PACKAGE)
 BUILD_TIMEOUT_S = 180.0
 SHARE_FILES = (
     'package.xml',
@@ -37,6 +37,7 @@ SHARE_FILES = (
     'urdf/esd_endoscope.urdf',
 )
 AMENT_MARKER = f'share/ament_index/resource_index/packages/{PACKAGE}'
+EXECUTABLE_BITS = 0o111
 
 
 def _copy_sources(destination: Path) -> Path:
@@ -80,6 +81,9 @@ def test_wheel_ships_the_ament_index_marker_package_xml_and_data(wheel: zipfile.
     assert f'{PACKAGE}/launch/launcher.py' in names
     assert all(f'{PACKAGE}/ros/nodes/{name}.py' in names for name in START_ORDER)
     assert not any(name.startswith('test/') for name in names)
+    # bin/esd, the launcher a colcon install puts on PATH, keeps its executable bit
+    launcher = wheel.getinfo(f'{data}/bin/esd')
+    assert (launcher.external_attr >> 16) & EXECUTABLE_BITS == EXECUTABLE_BITS
 
 
 def test_wheel_declares_an_entry_point_per_node(wheel: zipfile.ZipFile) -> None:
@@ -143,3 +147,16 @@ def test_colcon_build_installs_the_executables_where_ros2_run_looks(tmp_path: Pa
     assert result.returncode == 2, result.stdout + result.stderr
     assert str(share / 'config' / 'scenarios' / 'no_such_scenario.yaml') in result.stderr
     assert 'scenario1' in result.stderr
+    # The documented way in: `. install/setup.bash` (colcon-bash) puts install/esd_ros/bin first
+    # on PATH, and the `esd` there runs the installed package.
+    launcher = prefix / 'bin' / 'esd'
+    assert launcher.is_file() and os.access(launcher, os.X_OK), launcher
+    environment = dict(os.environ)
+    for name in ('AMENT_PREFIX_PATH', 'PYTHONPATH', 'ESD_ROS_SHARE'):
+        environment.pop(name, None)
+    shell = _run(['bash', '-c', '. install/setup.bash && command -v esd && esd --help && '
+                  'echo "AMENT_PREFIX_PATH=$AMENT_PREFIX_PATH"'], cwd=tmp_path, env=environment)
+    lines = shell.stdout.splitlines()
+    assert lines[0] == str(launcher)
+    assert lines[1].startswith('usage: esd ')
+    assert f'AMENT_PREFIX_PATH={prefix}' in lines

@@ -40,16 +40,35 @@ the LAMBDA_LOW_PERCENTILE of the per-tick rates (the conservative value judged a
 and their median. On the bag above: 142.6 1/s (5th percentile, just under the slowest mode's
 149 1/s) and 219.6 1/s (median). Only the directions the run excites are measured: the slowest
 mode of ``A`` over the whole workspace may be slower.
+
+Realtime bags. Each node stamps its output with its own clock when its timer fires, so /ee_twist
+(on the plant's tick grid) and /safe_twist never share a stamp: each /ee_twist sample is paired
+with the latest /safe_twist at or before it, no older than the controller's input timeout (an
+older one the controller does not track: it brakes). The per-tick rates then stop meaning what
+they mean in lockstep: the realtime plant applies a command from the first step after it
+arrived, holds it for at most two periods, then coasts, and on a loaded machine a third to a
+half of the periods get no new command; a tick where the loop did not act reads a rate of 0 (the
+error did not change), one where a held command overshot a negative rate, and the
+LAMBDA_LOW_PERCENTILE picks those. Measured on six 2 s runs of ``esd sim scenario1 --mode
+realtime`` on the 2-core VM: 5th percentiles -309 to -686 1/s and medians of about 0 over 33-71
+informative ticks, least-squares fits 46-223 1/s. So on realtime bags the least-squares rate is
+the one judged (``judge_fit``): the error's contraction per period over every tick, the periods
+the loop skipped counted as no contraction. It is less conservative than the lockstep judgement
+(the fit weighs the fast modes, see above); the percentiles are still reported.
+
+A rate is judged only from at least MIN_INFORMATIVE_TICKS informative ticks: with fewer, the
+LAMBDA_LOW_PERCENTILE is one tick's rate, and the report says lambda cannot be measured rather
+than compare it with alpha.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 import math
 
 import numpy as np
 
-from esd_ros.bags.signals import TimeSeries
+from esd_ros.bags.signals import TimeSeries, latest_at_or_before
 from esd_ros.contract.units import NS_PER_S
 
 # Per-tick rates only from ticks whose differenced error is at least this many times the
@@ -60,6 +79,12 @@ LAMBDA_LOW_PERCENTILE = 5.0
 # A one-tick contraction at or below this means "converged within the tick": the rate saturates
 # at -ln(floor)/dt instead of going to infinity.
 RHO_FLOOR = 1e-6
+# Below this many informative ticks the LAMBDA_LOW_PERCENTILE is the smallest rate, one tick's
+# (1 / 0.05 = 20): lambda is then reported as not measurable, not compared with alpha.
+MIN_INFORMATIVE_TICKS = round(100.0 / LAMBDA_LOW_PERCENTILE)
+# How /ee_twist and /safe_twist samples were paired (TrackingReport.pairing).
+PAIRED_BY_EQUAL_STAMPS = 'equal stamps'
+PAIRED_BY_LATEST = 'latest /safe_twist at or before each /ee_twist'
 
 
 @dataclass(frozen=True)
@@ -73,16 +98,35 @@ class TrackingReport:
     lambda_median: float | None    # 1/s, median of the per-tick rates
     informative_pairs: int         # ticks whose differenced error is well above the noise floor
     noise_floor: float             # m/s, LAMBDA_NOISE_PERCENTILE of the fit residual
-    precondition_met: bool | None  # lambda_low (lambda_fit without informative ticks) > alpha
+    precondition_met: bool | None  # judged > alpha; None when lambda is not measurable
+    paired: int = 0                # /ee_twist samples paired with a /safe_twist
+    samples: int = 0               # /ee_twist samples
+    pairing: str = PAIRED_BY_EQUAL_STAMPS
+    max_age: float | None = None   # s, the oldest /safe_twist paired (PAIRED_BY_LATEST)
+    judged_by_fit: bool = False    # lambda_fit is judged, not lambda_low (realtime)
+    min_informative: int = MIN_INFORMATIVE_TICKS
 
     @property
     def judged(self) -> float | None:
-        """:return: the rate judged against alpha: lambda_low, else lambda_fit (1/s)."""
-        return self.lambda_low if self.lambda_low is not None else self.lambda_fit
+        """:return: the rate judged against alpha: lambda_low, or lambda_fit (1/s)."""
+        if self.judged_by_fit or self.lambda_low is None:
+            return self.lambda_fit
+        return self.lambda_low
+
+    @property
+    def measurable(self) -> bool:
+        """:return: whether enough ticks were informative to judge lambda against alpha."""
+        return self.informative_pairs >= self.min_informative
 
 
 def velocity_loop_rate(
-    measured: TimeSeries, safe: TimeSeries, alpha: float, period_ns: int
+    measured: TimeSeries,
+    safe: TimeSeries,
+    alpha: float,
+    period_ns: int,
+    *,
+    max_age_ns: int | None = None,
+    judge_fit: bool = False,
 ) -> TrackingReport:
     """
     Measure lambda from the recorded tip velocity and safe velocity (see the module docstring).
@@ -91,13 +135,28 @@ def velocity_loop_rate(
     :param safe: commanded safe velocity, /safe_twist linear (m/s), unique increasing stamps.
     :param alpha: CBF gain the rate is judged against (1/s).
     :param period_ns: the plant period (ns): only ticks one period apart are used.
+    :param max_age_ns: None: pair samples of equal stamps (lockstep); else pair each /ee_twist
+        with the latest /safe_twist at or before it, at most this much older (ns, realtime).
+    :param judge_fit: judge the least-squares rate, not the LAMBDA_LOW_PERCENTILE (realtime).
     :return: the report (no rate when the bag has no three consecutive ticks of both topics).
     """
-    empty = TrackingReport(alpha, 0, None, None, None, 0, 0.0, None)
+    empty = TrackingReport(
+        alpha, 0, None, None, None, 0, 0.0, None,
+        pairing=PAIRED_BY_EQUAL_STAMPS if max_age_ns is None else PAIRED_BY_LATEST,
+        max_age=None if max_age_ns is None else max_age_ns / NS_PER_S,
+        judged_by_fit=judge_fit,
+        samples=len(measured),
+    )
     if period_ns <= 0:
         return empty
-    common, measured_index, safe_index = np.intersect1d(
-        measured.stamps_ns, safe.stamps_ns, assume_unique=True, return_indices=True)
+    if max_age_ns is None:
+        common, measured_index, safe_index = np.intersect1d(
+            measured.stamps_ns, safe.stamps_ns, assume_unique=True, return_indices=True)
+    else:
+        latest = latest_at_or_before(measured.stamps_ns, safe.stamps_ns, max_age_ns)
+        measured_index = np.flatnonzero(latest >= 0)
+        common, safe_index = measured.stamps_ns[measured_index], latest[measured_index]
+    empty = replace(empty, paired=int(common.size))
     if common.size < 3:
         return empty
     step = np.diff(common) == period_ns
@@ -115,7 +174,7 @@ def velocity_loop_rate(
     energy = np.einsum('ij,ij->i', before, before)
     total = float(energy.sum())
     if total == 0.0:
-        return TrackingReport(alpha, int(middle.size), None, None, None, 0, 0.0, None)
+        return replace(empty, pairs=int(middle.size))
     period_s = period_ns / NS_PER_S
     rho = float(np.einsum('ij,ij->i', after, before).sum()) / total
     lambda_fit = -math.log(max(rho, RHO_FLOOR)) / period_s
@@ -133,20 +192,25 @@ def velocity_loop_rate(
         rates = -np.log(ratios) / period_s
         low = float(np.percentile(rates, LAMBDA_LOW_PERCENTILE))
         median = float(np.median(rates))
-    judged = low if low is not None else lambda_fit
-    return TrackingReport(
-        alpha=alpha,
+    report = replace(
+        empty,
         pairs=int(middle.size),
         lambda_fit=lambda_fit,
         lambda_low=low,
         lambda_median=median,
         informative_pairs=int(informative.sum()),
         noise_floor=noise,
-        precondition_met=bool(judged > alpha),
     )
+    judged = report.judged
+    if not report.measurable or judged is None:
+        return report
+    return replace(report, precondition_met=bool(judged > alpha))
 
 
 __all__ = [
+    'MIN_INFORMATIVE_TICKS',
+    'PAIRED_BY_EQUAL_STAMPS',
+    'PAIRED_BY_LATEST',
     'TrackingReport',
     'velocity_loop_rate',
 ]

@@ -33,19 +33,28 @@ topic is used when it is there, and its section is empty, with a warning, when i
 * **CBF condition** (/ee_pose, /parameter_events): ``h' >= -alpha h`` along the recorded
   trajectory, checked on each interval between consecutive samples in its integral form (see
   :func:`cbf_condition`), and the filter's own promise ``grad h(x_k) . xs'_k >= -alpha h(x_k)``
-  per sample (/safe_twist), with the alpha in force at each sample: the scenario's until the
+  per sample (/safe_twist; not on a realtime bag, whose /safe_twist stamps do not say which
+  /ee_pose it was computed at), with the alpha in force at each sample: the scenario's until the
   safety filter's ``alpha`` parameter is declared or changed (a recorded ParameterEvent, in force
   for the samples stamped after it). Every recorded parameter change is listed.
 * **velocity loop** (/ee_twist, /safe_twist): the convergence rate ``lambda`` of the tracking
   error ``x' - xs'`` estimated from the data, model-free, over consecutive plant ticks, and
-  whether ``lambda > alpha`` (the precondition of the paper's Theorem 3). See
-  :func:`esd_ros.analysis.rates.velocity_loop_rate` (``esd sweep`` reports the same).
+  whether ``lambda > alpha`` (the precondition of the paper's Theorem 3), or that it cannot be
+  measured (too few informative ticks). See :func:`esd_ros.analysis.rates.velocity_loop_rate`
+  (``esd sweep`` reports the same). In lockstep the two topics are paired by equal stamps; in
+  realtime (the plant's recorded ``mode``; without one, a /safe_twist stamped at no plant tick)
+  each /ee_twist with the latest /safe_twist at or before it, within the velocity controller's
+  input timeout.
 * **the cut** (/ee_pose, /reference_path): degrees swept around each removed tumor, clearance to
   its margin, deviation from the reference path during its loop.
 * **conservatism** (/safe_twist, /desired_twist, /reference): how often the filter changed the
-  desired velocity and how far the tip then was from the reference.
-* **completeness** (every topic): messages per topic, stamps monotonic, gaps against the plant
-  rate, and whether the bag is truncated (then what was read is judged).
+  desired velocity and how far the tip then was from the reference. Each /safe_twist is compared
+  with the /desired_twist it was computed from: of the same stamp in lockstep, the latest at or
+  before it (within the filter's input timeout) in realtime, with the number paired.
+* **completeness** (every topic): messages per topic, stamps monotonic (a topic several nodes
+  publish, each with its own clock, per publisher when its messages name it, else only its
+  record times), gaps against the plant rate, and whether the bag is truncated (then what was
+  read is judged).
 * **faults** (/diagnostics): per node, the largest ``foreign_messages``, ``brake_ticks`` and
   ``rejected_inputs`` counter reported (they do not change the verdict).
 
@@ -67,7 +76,12 @@ from typing import Any
 
 import numpy as np
 
-from esd_ros.analysis.rates import LAMBDA_LOW_PERCENTILE, TrackingReport, velocity_loop_rate
+from esd_ros.analysis.rates import (
+    LAMBDA_LOW_PERCENTILE,
+    PAIRED_BY_EQUAL_STAMPS,
+    TrackingReport,
+    velocity_loop_rate,
+)
 from esd_ros.bags.reader import (
     BagContents,
     BagReader,
@@ -77,7 +91,14 @@ from esd_ros.bags.reader import (
     TopicInfo,
     leading_stamps_ns,
 )
-from esd_ros.bags.signals import SIGNAL_TOPICS, RunSignals, TimeSeries, load_signals, typed_records
+from esd_ros.bags.signals import (
+    SIGNAL_TOPICS,
+    RunSignals,
+    TimeSeries,
+    latest_at_or_before,
+    load_signals,
+    typed_records,
+)
 from esd_ros.contract.exit_codes import (
     EXIT_INCOMPLETE,
     EXIT_SAFE,
@@ -85,23 +106,30 @@ from esd_ros.contract.exit_codes import (
     EXIT_UNSAFE,
     EXIT_UNVERIFIABLE,
 )
+from esd_ros.contract.modes import RunMode
 from esd_ros.contract.topics import (
     CLOCK,
     DESIRED_TWIST,
     DIAGNOSTICS,
+    DIAGNOSTICS_FINAL_KEY,
+    DIAGNOSTICS_SENT_PREFIX,
     EE_POSE,
     EE_TWIST,
+    ENDOSCOPE_PLANT,
     JOINT_STATES,
     PARAMETER_EVENTS,
     REFERENCE,
     REFERENCE_PATH,
+    ROOT_NAMESPACE,
     SAFE_TWIST,
     SAFETY_FILTER,
     SCENARIO,
+    VELOCITY_CONTROLLER,
+    topic_spec,
 )
 from esd_ros.contract.units import MM_PER_M, MS_PER_S, NS_PER_S
 from esd_ros.core.barriers import Barrier, BarrierKind, LatchRule, tumor_label
-from esd_ros.core.defaults import DEFAULT_ALPHA, DEFAULT_CHECK_TOLERANCE
+from esd_ros.core.defaults import DEFAULT_ALPHA, DEFAULT_CHECK_TOLERANCE, DEFAULT_INPUT_TIMEOUT_S
 from esd_ros.core.disturbance import NOMINAL_SPEC
 from esd_ros.core.planner import CutPlanner, circle_basis, marking_plane_normal
 from esd_ros.core.safe_set import SafeSet, activation_mask_over_time
@@ -112,9 +140,11 @@ SAFETY_TOLERANCE_M = 1e-6  # a sample with h < -1e-6 m is a violation
 # kept out of (a margin), 'depth' for what it is kept inside (a shell), whatever the geometry.
 REPORT_KINDS = {BarrierKind.KEEP_OUT: 'tumor', BarrierKind.KEEP_IN: 'depth'}
 # "Filter active" is not on a topic: a tick is active when the safe velocity differs from the
-# desired one of the same stamp by more than this (m/s). NOMINAL ticks return the desired
+# desired one it was computed from (of the same stamp in lockstep; in realtime from each it may
+# have been, see _conservatism_latest) by more than this (m/s). NOMINAL ticks return the desired
 # velocity bit for bit, so any correction the QP makes is far above it.
 FILTER_ACTIVE_TOLERANCE = 1e-9
+PAIRED_WITH_LATEST_DESIRED = 'latest /desired_twist at or before each /safe_twist'
 # The filter certifies grad h . xs' >= -alpha h to this (m/s) before publishing.
 COMMAND_CHECK_TOLERANCE = DEFAULT_CHECK_TOLERANCE
 # CBF condition on the trajectory (see cbf_condition): tolerance = factor * alpha dt^2 / 12 *
@@ -151,11 +181,23 @@ DECODED_TOPICS = (
     DIAGNOSTICS,  # ~1 message per node per second: the plant's reports name its disturbance
     PARAMETER_EVENTS,  # declarations at startup, then one per `ros2 param set`
 )
-# Every node publishes these, each stamped with its own clock.
-NODE_WIDE_TOPICS = (DIAGNOSTICS, PARAMETER_EVENTS)
+# A contract topic whose publisher is this is published by every node (each with its own clock).
+EVERY_NODE = '*'
+# How each message of a topic with several publishers names its publisher (see
+# _publisher_stamps): /diagnostics by the DiagnosticStatus names and hardware ids it carries,
+# /parameter_events by its node.
+PUBLISHER_NAMED_TOPICS = (DIAGNOSTICS, PARAMETER_EVENTS)
+# TopicCompleteness.stamp_source: header (leading) stamps, one publisher's or checked per
+# publisher, or record times (no stamp, or several publishers the bag does not tell apart).
+STAMPS_HEADER = 'header'
+STAMPS_PER_PUBLISHER = 'header, per publisher'
+STAMPS_RECORD = 'record'
 # The plant publishes these with the stamp of each tick: the earliest is the run's start.
 PLANT_TICK_TOPICS = (EE_POSE, EE_TWIST, JOINT_STATES, CLOCK)
-PLANT_STATUS_NAME = 'esd_ros/endoscope_plant'
+STATUS_NAME_PREFIX = 'esd_ros/'   # a node's DiagnosticStatus name: the prefix and its name
+PLANT_STATUS_NAME = STATUS_NAME_PREFIX + ENDOSCOPE_PLANT
+MODE_KEY = 'mode'
+INPUT_TIMEOUT_KEY = 'input_timeout_s'
 DISTURBANCE_KEY = 'disturbance'
 DISTURBANCE_BOUND_KEY = 'disturbance_torque_bound'
 PLANT_RATE_KEY = 'rate_hz'
@@ -285,7 +327,7 @@ class CutReport:
 
 @dataclass(frozen=True)
 class ConservatismReport:
-    ticks: int                     # samples with /safe_twist and /desired_twist
+    ticks: int                     # /safe_twist samples paired with a /desired_twist
     active_ticks: int              # ||xs' - xd'|| > tolerance
     active_fraction: float
     active_time: float             # s
@@ -293,6 +335,18 @@ class ConservatismReport:
     integrated_deviation: float | None   # m s, integral of ||x - p_ref|| over the active ticks
     mean_active_deviation: float | None  # m, that integral / active time
     reference_source: str | None   # '/reference' or 'scenario'
+    pairing: str = PAIRED_BY_EQUAL_STAMPS   # or PAIRED_WITH_LATEST_DESIRED (realtime)
+    safe_samples: int | None = None  # /safe_twist samples (PAIRED_WITH_LATEST_DESIRED)
+    max_age: float | None = None   # s, the oldest /desired_twist paired (the filter's timeout)
+
+
+@dataclass(frozen=True)
+class RecordingLoss:
+    """Messages a node sent on a topic that the bag does not hold (from its final report)."""
+
+    topic: str
+    sent: int
+    recorded: int
 
 
 @dataclass(frozen=True)
@@ -300,10 +354,10 @@ class TopicCompleteness:
     topic: str
     type_name: str
     messages: int
-    stamp_source: str              # 'header' (leading stamp) or 'record' (record time)
+    stamp_source: str              # STAMPS_HEADER, STAMPS_PER_PUBLISHER or STAMPS_RECORD
     record_backsteps: int          # record times going backwards
-    stamp_backsteps: int | None    # header stamps going backwards (None: no header)
-    duplicate_stamps: int
+    stamp_backsteps: int | None    # header stamps going backwards (None: not checked)
+    duplicate_stamps: int          # of the stamps checked (per publisher when so checked)
     median_period: float | None    # s
     at_plant_rate: bool
     gaps: int                      # intervals > GAP_FACTOR plant periods (plant-rate topics)
@@ -319,6 +373,12 @@ class CompletenessReport:
     plant_rate_hz: float | None
     messages: int
     topics: tuple[TopicCompleteness, ...]
+    # From the nodes' final /diagnostics reports (what each sent per topic): the topics whose
+    # sent counts are known, what the bag lacks of them, and the nodes that reported sent
+    # counts but no final report (stopped without one: their last messages are not counted).
+    accounted_topics: tuple[str, ...] = ()
+    losses: tuple[RecordingLoss, ...] = ()
+    unaccounted_nodes: tuple[str, ...] = ()
 
     @property
     def monotonic(self) -> bool:
@@ -331,8 +391,8 @@ class CompletenessReport:
 
     @property
     def complete(self) -> bool:
-        """:return: not truncated, monotonic, and no gap on any plant-rate topic."""
-        return (not self.truncated and self.monotonic
+        """:return: not truncated, monotonic, no gap on a plant-rate topic, nothing lost."""
+        return (not self.truncated and self.monotonic and not self.losses
                 and all(topic.gaps == 0 for topic in self.topics))
 
 
@@ -483,6 +543,19 @@ class RecordingFacts:
     dropped_periods: int = 0               # the largest the plant reported
     parameter_events: tuple[ParameterEventRecord, ...] = ()
     parameter_events_recorded: bool = False
+    run_mode: str | None = None            # the plant's /diagnostics mode (a RunMode value)
+    # Per DiagnosticStatus name, the input_timeout_s the node reported (realtime nodes do).
+    input_timeouts: dict[str, float] = field(default_factory=dict)
+
+    def input_timeout_ns(self, node: str) -> int:
+        """
+        Give the input timeout a node ran with.
+
+        :param node: a node of the registry, e.g. 'safety_filter'.
+        :return: its reported input timeout, else the default one (ns).
+        """
+        seconds = self.input_timeouts.get(STATUS_NAME_PREFIX + node, DEFAULT_INPUT_TIMEOUT_S)
+        return round(seconds * NS_PER_S)
 
 
 @dataclass(frozen=True)
@@ -504,6 +577,7 @@ class VerificationReport:
     warnings: tuple[str, ...] = field(default_factory=tuple)
     disturbance: str | None = None              # the plant's disturbance SPEC, when recorded
     disturbance_torque_bound: float | None = None  # its ||d||_inf (N | N m)
+    namespace: str | None = None   # the graph's ROS namespace, when not the root
     sample_check: SampleCheckReport | None = None
     coverage: CoverageReport | None = None
     task: TaskReport | None = None
@@ -759,6 +833,106 @@ def _conservatism(
         mean_active_deviation=mean,
         reference_source=source,
     )
+
+
+def _conservatism_latest(
+    scenario: Scenario,
+    start_ns: int,
+    tip_ns: np.ndarray,
+    positions: np.ndarray,
+    signals: RunSignals,
+    max_age_ns: int,
+) -> ConservatismReport | None:
+    """
+    Measure filter activity where no two topics share a stamp (realtime).
+
+    Each /safe_twist is paired with the /desired_twist the filter used: the latest one at or
+    before it, at most ``max_age_ns`` older (an older one the filter does not use: it holds zero
+    velocity). On a loaded machine the filter may not have received that one yet and filtered
+    an earlier one (measured: on 177 of the 382 nominal ticks of a 7 s run at 1 kHz), so a tick
+    is active when the /safe_twist differs from every /desired_twist of that timeout window
+    (a nominal tick passes the one it used through bit for bit). A command is in force until the
+    next; the deviation while active is that of the latest tip sample and /reference at or
+    before it.
+
+    :param scenario: the scenario (its path when there is no /reference).
+    :param start_ns: the run's start (ns).
+    :param tip_ns: (N,) the judged /ee_pose stamps, increasing (ns).
+    :param positions: (N, 3) their positions (m).
+    :param signals: the recorded signals.
+    :param max_age_ns: the safety filter's input timeout (ns).
+    :return: the report, None without /safe_twist or /desired_twist.
+    """
+    if signals.safe_velocity is None or signals.desired_velocity is None:
+        return None
+    safe, desired = signals.safe_velocity, signals.desired_velocity
+    latest = latest_at_or_before(safe.stamps_ns, desired.stamps_ns, max_age_ns)
+    paired = latest >= 0
+    # The earliest /desired_twist of each window (at most max_age_ns before the /safe_twist).
+    earliest = np.searchsorted(desired.stamps_ns, safe.stamps_ns - max_age_ns, side='left')
+    closest = np.full(len(safe), np.inf)
+    for back in range(int(np.max(latest - earliest + 1, initial=0))):
+        candidate = latest - back
+        inside = paired & (candidate >= earliest)
+        distance = np.linalg.norm(safe.values[inside] - desired.values[candidate[inside]],
+                                  axis=1)
+        closest[inside] = np.minimum(closest[inside], distance)
+    active = paired & (closest > FILTER_ACTIVE_TOLERANCE)
+    times = safe.seconds(start_ns)
+    steps = np.diff(times)
+    durations = np.append(steps, float(np.median(steps)) if steps.size else 0.0)
+    integrated = mean = None
+    source = None
+    if np.any(active):
+        stamps = safe.stamps_ns[active]
+        tip_index = latest_at_or_before(stamps, tip_ns, max_age_ns)
+        if signals.reference is not None:
+            has_reference, reference = signals.reference.latest(stamps, max_age_ns)
+            source = REFERENCE
+        else:
+            path = CutPlanner(scenario).path
+            has_reference = np.ones(len(stamps), dtype=bool)
+            reference = np.array([path.sample(float(t))[0] for t in times[active]])
+            source = 'scenario'
+        found = (tip_index >= 0) & has_reference
+        deviation = np.linalg.norm(positions[tip_index[found]]
+                                   - reference[found[has_reference]], axis=1)
+        weights = durations[active][found]
+        integrated = float(np.sum(deviation * weights))
+        covered = float(weights.sum())
+        mean = integrated / covered if covered > 0 else None
+    ticks = int(paired.sum())
+    return ConservatismReport(
+        ticks=ticks,
+        active_ticks=int(active.sum()),
+        active_fraction=float(active.sum()) / ticks if ticks else 0.0,
+        active_time=float(durations[active].sum()),
+        tolerance=FILTER_ACTIVE_TOLERANCE,
+        integrated_deviation=integrated,
+        mean_active_deviation=mean,
+        reference_source=source,
+        pairing=PAIRED_WITH_LATEST_DESIRED,
+        safe_samples=len(safe),
+        max_age=max_age_ns / NS_PER_S,
+    )
+
+
+def _stamped_apart(facts: RecordingFacts, signals: RunSignals, tip_ns: np.ndarray) -> bool:
+    """
+    Tell whether the nodes stamped their outputs with their own clocks (realtime).
+
+    :param facts: what the bag says of the run (the plant's recorded mode).
+    :param signals: the recorded signals.
+    :param tip_ns: the /ee_pose stamps.
+    :return: the plant's recorded mode is realtime; without one, some /safe_twist is stamped
+        at no plant tick (in lockstep each is stamped with the tick it was computed for).
+    """
+    if facts.run_mode is not None:
+        return facts.run_mode == RunMode.REALTIME.value
+    safe = signals.safe_velocity
+    if safe is None or not len(safe):
+        return False
+    return not bool(np.all(np.isin(safe.stamps_ns, tip_ns)))
 
 
 # --- Judging a trajectory -----------------------------------------------------------------------
@@ -1061,8 +1235,17 @@ def verify_trajectory(
     values = safe_set.values(positions) if len(positions) else np.zeros((0, safe_set.size))
     enforced = activation_mask_over_time(safe_set, values)
 
+    # Realtime: the nodes stamp with their own clocks, so no two topics share a stamp; each
+    # output is paired with the latest input at or before it, within the node's input timeout.
+    realtime = _stamped_apart(facts, signals, all_ns)
     commands: list[CommandConditionReport | None] = [None] * safe_set.size
-    if signals.safe_velocity is not None and len(positions):
+    if signals.safe_velocity is not None and len(positions) and realtime:
+        # The filter's stamp is its clock, not the /ee_pose it filtered at, and on a loaded
+        # machine that is not always the latest one before it (measured: the one before on 576
+        # of 1472 ticks of a 1 kHz run): at the wrong pose its promise reads as broken by um/s.
+        warnings.append(f"{SAFE_TWIST}: the filter's promise grad h . xs' >= -alpha h is not "
+                        f'checked: realtime stamps do not say which {EE_POSE} it was computed at')
+    elif signals.safe_velocity is not None and len(positions):
         commands = list(_command_condition(
             safe_set, time_ns, times, positions, values, enforced, signals.safe_velocity, alphas
         ))
@@ -1119,21 +1302,34 @@ def verify_trajectory(
     tracking = None
     if signals.measured_velocity is not None and signals.safe_velocity is not None:
         largest_alpha = float(alphas.max()) if alphas.size else alpha
-        tracking = velocity_loop_rate(signals.measured_velocity, signals.safe_velocity,
-                                      largest_alpha, period_ns)
+        if realtime:
+            tracking = velocity_loop_rate(
+                signals.measured_velocity, signals.safe_velocity, largest_alpha, period_ns,
+                max_age_ns=facts.input_timeout_ns(VELOCITY_CONTROLLER), judge_fit=True)
+        else:
+            tracking = velocity_loop_rate(signals.measured_velocity, signals.safe_velocity,
+                                          largest_alpha, period_ns)
         if tracking.precondition_met is False:
             warnings.append(
                 f'velocity loop: lambda {_rate(tracking)} 1/s is not above alpha '
                 f'{largest_alpha:g} 1/s: the precondition of Theorem 3 does not hold'
             )
+        elif tracking.pairs == 0 and realtime:
+            warnings.append(
+                f'velocity loop: no three consecutive plant ticks of {EE_TWIST} paired with a '
+                f'{SAFE_TWIST} at most {_ms(tracking.max_age)} ms older: lambda not estimated')
         elif tracking.pairs == 0:
             warnings.append(f'velocity loop: no three consecutive plant ticks with {EE_TWIST} '
                             f'and {SAFE_TWIST} (a decimated bag?): lambda not estimated')
-        elif tracking.precondition_met is None:
+        elif tracking.lambda_fit is None:
             warnings.append('velocity loop: no tracking error in the bag: lambda not estimated')
     else:
         warnings.append(f'no {EE_TWIST} or no {SAFE_TWIST}: lambda not estimated')
-    conservatism = _conservatism(scenario, time_ns, times, positions, signals)
+    if realtime:
+        conservatism = _conservatism_latest(scenario, start_ns, time_ns, positions, signals,
+                                            facts.input_timeout_ns(SAFETY_FILTER))
+    else:
+        conservatism = _conservatism(scenario, time_ns, times, positions, signals)
     if conservatism is None:
         warnings.append(f'no {SAFE_TWIST} or no {DESIRED_TWIST}: filter activity not measured')
     if completeness is not None:
@@ -1172,13 +1368,22 @@ def _completeness_warnings(report: CompletenessReport) -> list[str]:
     for topic in report.topics:
         backsteps = (topic.stamp_backsteps if topic.stamp_backsteps is not None
                      else topic.record_backsteps)
-        if backsteps:
+        if backsteps and topic.stamp_source == STAMPS_PER_PUBLISHER:
+            warnings.append(f'{topic.topic}: header stamps go backwards {backsteps} times '
+                            "within one publisher's messages")
+        elif backsteps:
             warnings.append(f'{topic.topic}: {topic.stamp_source} stamps go backwards '
                             f'{backsteps} times')
         if topic.gaps:
             warnings.append(f'{topic.topic}: {topic.gaps} gaps against the plant rate '
                             f'({topic.missing_ticks} ticks missing, largest '
                             f'{topic.largest_interval:.4f} s)')
+    for loss in report.losses:
+        warnings.append(f'{loss.topic}: the bag lacks {loss.sent - loss.recorded} of the '
+                        f'{loss.sent} messages its publisher sent (its final /diagnostics)')
+    if report.unaccounted_nodes:
+        warnings.append('no final /diagnostics from ' + ', '.join(report.unaccounted_nodes)
+                        + ' (stopped without one): losses of their last messages are not known')
     return warnings
 
 
@@ -1190,12 +1395,87 @@ def _keep_policy(reader: BagReader) -> Callable[[TopicInfo], Keep]:
     return keep
 
 
-def completeness_report(contents: BagContents, plant_period_s: float | None) -> CompletenessReport:
+def publisher_order(stamps_ns: np.ndarray, publishers: Sequence[str]) -> tuple[int, int]:
+    """
+    Check the stamps of a topic several publishers share, each publisher's on its own.
+
+    Each publisher stamps with its own clock, so their messages interleave in any order; only
+    one publisher's stamps going backwards (in recording order) is a fault.
+
+    :param stamps_ns: (N,) stamps in recording order (ns).
+    :param publishers: (N,) which publisher sent each message.
+    :return: (steps backwards, repeated stamps), summed over the publishers.
+    :raises ValueError: when the two lengths differ.
+    """
+    stamps = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
+    if stamps.size != len(publishers):
+        raise ValueError(f'publisher_order: {stamps.size} stamps, {len(publishers)} publishers')
+    if stamps.size < 2:
+        return 0, 0
+    _, codes = np.unique(np.asarray(publishers, dtype=object), return_inverse=True)
+    order = np.argsort(codes, kind='stable')      # by publisher, each in recording order
+    same = codes[order][1:] == codes[order][:-1]
+    steps = np.diff(stamps[order])[same]
+    return int(np.sum(steps < 0)), int(np.sum(steps == 0))
+
+
+def _several_publishers(name: str, info: TopicInfo) -> bool:
+    """:return: whether a topic is published by every node, or the bag saw several offers."""
+    try:
+        every_node = topic_spec(name).publisher == EVERY_NODE
+    except KeyError:
+        every_node = False
+    # rosbag2 records one offered QoS profile per publisher it saw (ours: the recorder's one).
+    return every_node or len(info.offered_qos) > 1
+
+
+def _publisher_stamps(contents: BagContents, name: str) -> tuple[np.ndarray, list[str]] | None:
+    """
+    Read the stamp and the publisher of every message of a topic that names its publisher.
+
+    :param contents: the bag as read (the topic's messages kept whole).
+    :param name: the topic.
+    :return: stamps (ns) and publishers in recording order; None when the topic does not name
+        them (see PUBLISHER_NAMED_TOPICS) or a message cannot be decoded.
+    """
+    records = contents.topics[name]
+    if name not in PUBLISHER_NAMED_TOPICS or len(records.data) != records.count:
+        return None
+    stamps: list[int] = []
+    publishers: list[str] = []
+    for data in records.data:
+        try:
+            message = contents.deserialize(name, data)
+        except BagReadError:
+            return None
+        if name == DIAGNOSTICS:
+            stamp = message.header.stamp
+            publisher = ','.join(sorted(f'{status.hardware_id}:{status.name}'
+                                        for status in message.status))
+        else:
+            stamp, publisher = message.stamp, str(message.node)
+        stamps.append(int(stamp.sec) * NS_PER_S + int(stamp.nanosec))
+        publishers.append(publisher)
+    return np.array(stamps, dtype=np.int64), publishers
+
+
+def completeness_report(
+    contents: BagContents,
+    plant_period_s: float | None,
+    *,
+    sent: SentCounts | None = None,
+) -> CompletenessReport:
     """
     Count, check the order of and look for gaps in every topic of a read bag.
 
+    Header stamps are checked in recording order: those of a topic with one publisher as one
+    sequence, those of a topic several publishers share per publisher when its messages say
+    which (/diagnostics, /parameter_events), else not at all (each publisher stamps with its own
+    clock). Record times are the recorder's, one sequence whoever published.
+
     :param contents: the bag as read (heads or whole messages kept for stamped topics).
     :param plant_period_s: the plant period (s), from /ee_pose stamps; None if unknown.
+    :param sent: what the nodes reported they sent (their /diagnostics), if known.
     :return: the report.
     """
     topics = []
@@ -1203,13 +1483,22 @@ def completeness_report(contents: BagContents, plant_period_s: float | None) -> 
     for name in sorted(contents.topics):
         records = contents.topics[name]
         record_times = records.log_times_ns
-        # Every node stamps node-wide topics with its own clock (sim or wall): only their record
-        # times are one sequence.
-        stamped = (records.count > 0 and len(records.data) == records.count
-                   and name not in NODE_WIDE_TOPICS
-                   and reader.has_leading_stamp(records.info.type_name))
-        stamps = leading_stamps_ns(records.data, topic=name) if stamped else record_times
-        steps = np.diff(stamps)
+        whole = records.count > 0 and len(records.data) == records.count
+        several = _several_publishers(name, records.info)
+        per_publisher = _publisher_stamps(contents, name) if whole and several else None
+        source = STAMPS_RECORD
+        if per_publisher is not None:
+            source = STAMPS_PER_PUBLISHER
+            stamps = per_publisher[0]
+            backsteps, duplicates = publisher_order(*per_publisher)
+        elif whole and not several and reader.has_leading_stamp(records.info.type_name):
+            source = STAMPS_HEADER
+            stamps = leading_stamps_ns(records.data, topic=name)
+        else:
+            stamps = record_times
+        if source != STAMPS_PER_PUBLISHER:
+            steps = np.diff(stamps)
+            backsteps, duplicates = int(np.sum(steps < 0)), int(np.sum(steps == 0))
         unique = np.unique(stamps)
         periods = np.diff(unique) / NS_PER_S
         median = float(np.median(periods)) if periods.size else None
@@ -1227,16 +1516,23 @@ def completeness_report(contents: BagContents, plant_period_s: float | None) -> 
             topic=name,
             type_name=records.info.type_name,
             messages=records.count,
-            stamp_source='header' if stamped else 'record',
+            stamp_source=source,
             record_backsteps=int(np.sum(np.diff(record_times) < 0)),
-            stamp_backsteps=int(np.sum(steps < 0)) if stamped else None,
-            duplicate_stamps=int(np.sum(steps == 0)),
+            stamp_backsteps=None if source == STAMPS_RECORD else backsteps,
+            duplicate_stamps=duplicates,
             median_period=median,
             at_plant_rate=at_rate,
             gaps=gaps,
             largest_interval=largest,
             missing_ticks=missing,
         ))
+    sent = sent if sent is not None else SentCounts()
+    counts = contents.message_counts
+    losses = tuple(
+        RecordingLoss(topic, count, counts.get(topic, 0))
+        for topic, count in sorted(sent.final.items())
+        if counts.get(topic, 0) < count and topic not in contents.decimated_topics
+    )
     return CompletenessReport(
         layout=contents.layout.value,
         truncated=contents.truncated,
@@ -1244,6 +1540,9 @@ def completeness_report(contents: BagContents, plant_period_s: float | None) -> 
         plant_rate_hz=1.0 / plant_period_s if plant_period_s else None,
         messages=contents.message_count,
         topics=tuple(topics),
+        accounted_topics=tuple(sorted(sent.final)),
+        losses=losses,
+        unaccounted_nodes=sent.unfinished,
     )
 
 
@@ -1252,6 +1551,7 @@ def verify_bag(
     *,
     tolerance: float = SAFETY_TOLERANCE_M,
     scenario: Scenario | None = None,
+    namespace: str | None = None,
 ) -> VerificationReport:
     """
     Verify a recorded run from the bag alone.
@@ -1260,15 +1560,24 @@ def verify_bag(
     :param tolerance: violation threshold (m).
     :param scenario: also judge against this scenario (a file given on the command line): when
         it differs from the bag's /scenario the run is judged against both.
+    :param namespace: the graph to judge, for a bag that holds graphs of several namespaces
+        (None: the bag's one graph; several without a choice are UNVERIFIABLE).
     :return: the report, judged against the strictest scenario candidate.
     :raises BagReadError: when the bag is unreadable, says nothing of what ran, or has no
         /ee_pose message.
     """
-    reader = BagReader(path)
+    reader = BagReader(path, namespace=namespace)
     contents = reader.read(_keep_policy(reader))
     damage = ''.join(f' (damaged: {problem})' for problem in contents.integrity.problems[:1])
     notes: list[str] = []
     common: list[Finding] = []
+    others = sorted(reader.namespaces - {reader.namespace})
+    if others and namespace is None:
+        # Two graphs' topics in one bag (two /scenario): which one ran is not the bag's to say.
+        common.append(_finding(Verdict.UNVERIFIABLE, (
+            f'the bag holds the graphs of {len(others) + 1} namespaces ({reader.namespace}, '
+            f'{", ".join(others)}): judged {reader.namespace}; choose with --namespace')))
+
     try:
         candidates = _scenario_candidates(contents, scenario, common)
     except BagReadError as err:
@@ -1290,6 +1599,8 @@ def verify_bag(
         dropped_periods=diagnostics.dropped_periods,
         parameter_events=tuple(events),
         parameter_events_recorded=events_recorded,
+        run_mode=diagnostics.run_mode,
+        input_timeouts=diagnostics.input_timeouts,
     )
     integrity = contents.integrity
     common.extend(_finding(Verdict.UNVERIFIABLE, f'integrity: {problem}')
@@ -1305,7 +1616,7 @@ def verify_bag(
         unique = np.unique(stamps)
         plant_period = float(np.median(np.diff(unique))) / NS_PER_S if unique.size > 1 else None
     notes.extend(loaded.notes)
-    completeness = completeness_report(contents, plant_period)
+    completeness = completeness_report(contents, plant_period, sent=diagnostics.sent)
     reports = [
         verify_trajectory(
             candidate,
@@ -1329,6 +1640,7 @@ def verify_bag(
         disturbance_torque_bound=diagnostics.disturbance_torque_bound,
         integrity=IntegrityReport.from_integrity(integrity),
         faults=diagnostics.faults,
+        namespace=reader.namespace if reader.namespace != ROOT_NAMESPACE else None,
     )
 
 
@@ -1421,6 +1733,14 @@ def _scenario_candidates(
 
 
 @dataclass(frozen=True)
+class SentCounts:
+    """What the nodes said they sent, per topic, in their final /diagnostics reports."""
+
+    final: dict[str, int] = field(default_factory=dict)   # topic -> messages sent in all
+    unfinished: tuple[str, ...] = ()   # nodes with sent counts but no final report
+
+
+@dataclass(frozen=True)
 class _DiagnosticsFacts:
     disturbance: str | None = None
     disturbance_torque_bound: float | None = None
@@ -1428,6 +1748,9 @@ class _DiagnosticsFacts:
     until_stopped: bool = False
     dropped_periods: int = 0
     faults: dict[str, dict[str, float]] = field(default_factory=dict)
+    run_mode: str | None = None
+    input_timeouts: dict[str, float] = field(default_factory=dict)
+    sent: SentCounts = field(default_factory=SentCounts)
 
 
 def _number(text: str | None) -> float | None:
@@ -1447,6 +1770,10 @@ def _recorded_diagnostics(contents: BagContents) -> _DiagnosticsFacts:
     until_stopped = False
     dropped = 0
     faults: dict[str, dict[str, float]] = {}
+    mode: str | None = None
+    timeouts: dict[str, float] = {}
+    final_sent: dict[str, dict[str, int]] = {}    # node -> its final report's sent counts
+    reporting: set[str] = set()                   # nodes whose reports carry sent counts
     for data in records.data:
         try:
             message = contents.deserialize(DIAGNOSTICS, data)
@@ -1459,16 +1786,31 @@ def _recorded_diagnostics(contents: BagContents) -> _DiagnosticsFacts:
                 if count is not None:
                     node = faults.setdefault(status.name, {})
                     node[key] = max(node.get(key, count), count)
+            timeout = _number(values.get(INPUT_TIMEOUT_KEY))
+            if timeout is not None and timeout > 0.0:
+                timeouts.setdefault(status.name, timeout)
+            sent = {key.removeprefix(DIAGNOSTICS_SENT_PREFIX): int(_number(value) or 0)
+                    for key, value in values.items() if key.startswith(DIAGNOSTICS_SENT_PREFIX)}
+            if sent:
+                reporting.add(status.name)
+                if values.get(DIAGNOSTICS_FINAL_KEY) == str(True):
+                    final_sent[status.name] = sent
             if status.name != PLANT_STATUS_NAME:
                 continue
+            mode = mode or values.get(MODE_KEY)
             if disturbance is None and DISTURBANCE_KEY in values:
                 disturbance = values[DISTURBANCE_KEY]
                 bound = _number(values.get(DISTURBANCE_BOUND_KEY))
             rate = rate or _number(values.get(PLANT_RATE_KEY))
             until_stopped = until_stopped or values.get(FINAL_TICK_KEY) == UNTIL_STOPPED
             dropped = max(dropped, int(_number(values.get(DROPPED_PERIODS_KEY)) or 0))
+    totals: dict[str, int] = {}
+    for counts in final_sent.values():
+        for topic, count in counts.items():
+            totals[topic] = totals.get(topic, 0) + count
+    sent_counts = SentCounts(totals, tuple(sorted(reporting - set(final_sent))))
     return _DiagnosticsFacts(disturbance, bound, rate if rate and rate > 0 else None,
-                             until_stopped, dropped, faults)
+                             until_stopped, dropped, faults, mode, timeouts, sent_counts)
 
 
 def _parameter_value(value: Any) -> tuple[str, float | None]:
@@ -1557,6 +1899,10 @@ def _seconds(value: float | None) -> str:
     return 'n/a' if value is None else f'{value:.3f}'
 
 
+def _ms(seconds: float | None) -> str:
+    return 'n/a' if seconds is None else f'{seconds * MS_PER_S:g}'
+
+
 def _count(value: float) -> str:
     return f'{value:.0f}' if float(value).is_integer() else f'{value:g}'
 
@@ -1585,7 +1931,9 @@ def format_report(report: VerificationReport) -> str:
     :return: the human-readable verdict table, the verdict and its reasons last.
     """
     lines = [
-        f'{report.source}: scenario {report.scenario}, {report.samples} tip samples over '
+        f'{report.source}: scenario {report.scenario}'
+        + (f' (namespace {report.namespace})' if report.namespace else '')
+        + f', {report.samples} tip samples over '
         f'{report.duration:.3f} s',
         f'{"constraint":<24}{"min h (mm)":>12}{"at t (s)":>10}{"enforced":>10}'
         f'{"h < -" + format(report.tolerance, "g") + " m":>18}',
@@ -1624,13 +1972,7 @@ def format_report(report: VerificationReport) -> str:
                  for change in report.parameter_changes)
     tracking = report.tracking
     if tracking is not None and tracking.lambda_fit is not None:
-        low = ('n/a' if tracking.lambda_low is None
-               else f'{tracking.lambda_low:.1f} 1/s (p{LAMBDA_LOW_PERCENTILE:g} of '
-               f'{tracking.informative_pairs} ticks)')
-        lines.append(
-            f'velocity loop: lambda {tracking.lambda_fit:.1f} 1/s (fit), {low}; '
-            f'lambda > alpha: {"yes" if tracking.precondition_met else "NO"} (Theorem 3)'
-        )
+        lines.append(_tracking_line(tracking))
     for cut in report.cuts:
         lines.append(
             f'cut around {cut.tumor}: {cut.swept_degrees:.1f} deg swept, clearance to the margin '
@@ -1650,9 +1992,16 @@ def format_report(report: VerificationReport) -> str:
                     f', integral of |x - p_ref| while active '
                     f'{conservatism.integrated_deviation * MM_PER_M:.4f} mm s (mean '
                     f'{_mm(conservatism.mean_active_deviation)} mm)')
+        if conservatism.pairing == PAIRED_BY_EQUAL_STAMPS:
+            ticks = f'{conservatism.ticks} ticks'
+        else:
+            ticks = (f'{conservatism.ticks} {SAFE_TWIST} (of {conservatism.safe_samples}) '
+                     f'paired with the {DESIRED_TWIST} the filter used (the latest at or '
+                     f'before, at most {_ms(conservatism.max_age)} ms older; active: unlike '
+                     'each of that window)')
         lines.append(
             f'filter active on {conservatism.active_fraction * 100:.1f} % of '
-            f"{conservatism.ticks} ticks (|xs' - xd'| > {conservatism.tolerance:g} m/s)"
+            f"{ticks} (|xs' - xd'| > {conservatism.tolerance:g} m/s)"
             f'{integral}'
         )
     if report.coverage is not None:
@@ -1666,6 +2015,13 @@ def format_report(report: VerificationReport) -> str:
             f'bag: {completeness.messages} messages on {len(completeness.topics)} topics, '
             f'plant rate {rate}, {status}'
         )
+        if completeness.accounted_topics:
+            lost = sum(loss.sent - loss.recorded for loss in completeness.losses)
+            lines.append(
+                f'recording: {"nothing" if not lost else lost} lost of what the nodes sent on '
+                f'{len(completeness.accounted_topics)} topics (their final /diagnostics)'
+                + ('' if not completeness.unaccounted_nodes else
+                   f'; {len(completeness.unaccounted_nodes)} node(s) sent no final report'))
     if report.integrity is not None:
         lines.append(f'integrity: {report.integrity.description}')
     if report.truncated and report.completeness is not None:
@@ -1695,6 +2051,30 @@ def format_report(report: VerificationReport) -> str:
     return '\n'.join(lines)
 
 
+def _tracking_line(tracking: TrackingReport) -> str:
+    """:return: the velocity-loop line: lambda against alpha, or why it cannot be judged."""
+    paired = ''
+    if tracking.pairing != PAIRED_BY_EQUAL_STAMPS:
+        paired = (f'; {tracking.paired} of {tracking.samples} {EE_TWIST} paired with the '
+                  f'latest {SAFE_TWIST} at or before, at most {_ms(tracking.max_age)} ms older')
+    if not tracking.measurable:
+        return (f'velocity loop: lambda cannot be measured: {tracking.informative_pairs} '
+                f'informative ticks of {tracking.pairs} (at least {tracking.min_informative} '
+                f'needed; the fit, {tracking.lambda_fit:.1f} 1/s, is not judged){paired}')
+    low = ('n/a' if tracking.lambda_low is None
+           else f'{tracking.lambda_low:.1f} 1/s (p{LAMBDA_LOW_PERCENTILE:g} of '
+           f'{tracking.informative_pairs} ticks)')
+    if tracking.judged_by_fit:
+        # Realtime: the fit is judged, the per-tick percentile read where the loop skipped a
+        # period (esd_ros/analysis/rates.py).
+        fit, low = f'{tracking.lambda_fit:.1f} 1/s (fit, judged)', f'{low} not judged'
+    else:
+        fit = f'{tracking.lambda_fit:.1f} 1/s (fit)'
+    return (f'velocity loop: lambda {fit}, {low}; '
+            f'lambda > alpha: {"yes" if tracking.precondition_met else "NO"} (Theorem 3)'
+            f'{paired}')
+
+
 def format_verdict(report: VerificationReport) -> str:
     """
     Format the verdict line.
@@ -1707,6 +2087,10 @@ def format_verdict(report: VerificationReport) -> str:
 
 
 __all__ = [
+    'PAIRED_WITH_LATEST_DESIRED',
+    'STAMPS_HEADER',
+    'STAMPS_PER_PUBLISHER',
+    'STAMPS_RECORD',
     'BagReadError',
     'CbfConditionReport',
     'CommandConditionReport',
@@ -1733,6 +2117,7 @@ __all__ = [
     'distance_to_polyline',
     'format_report',
     'format_verdict',
+    'publisher_order',
     'strictest',
     'swept_degrees',
     'velocity_loop_rate',

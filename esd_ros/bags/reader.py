@@ -1,19 +1,29 @@
 """
-Reading recorded runs back, from the bag alone: rosbag2 MCAP directories and bare ``.mcap`` files.
+Reading recorded runs back, from the bag alone: rosbag2 directories and bare ``.mcap`` files.
 
-One reader for three layouts:
+One reader for these layouts and storages:
 
 * a rosbag2 directory with ``metadata.yaml`` (what ``esd sim``, ``ros2 bag record`` or rosbags
-  write when the bag is closed);
+  write when the bag is closed), with MCAP or sqlite3 storage (the Humble/Iron default), and
+  rosbag2's zstd compression of whole files (``compression_mode: FILE``, ``.mcap.zstd`` files)
+  or of each message (``compression_mode: MESSAGE``);
 * a directory without ``metadata.yaml``: the writer was killed before it closed the bag;
 * a bare ``.mcap`` file.
 
-It walks the MCAP records itself (top-level records, then the records inside each chunk) instead
-of going through an index: a bag whose writer died has no footer, no summary and no index, and
-still holds every message of its complete chunks, and, when the cut falls inside a chunk, the
-complete messages before the cut. Whatever is missing at the end is reported as ``truncated``,
-never raised. The walk is also the fast path: a message it is not asked to keep costs one
-``struct.unpack_from`` (~1 us) and is never decoded.
+Two readers do the reading, chosen by the storage:
+
+* **MCAP** (every compression mode): the project's own record walker. It walks the MCAP records
+  itself (top-level records, then the records inside each chunk) instead of going through an
+  index: a bag whose writer died has no footer, no summary and no index, and still holds every
+  message of its complete chunks, and, when the cut falls inside a chunk, the complete messages
+  before the cut. Whatever is missing at the end is reported as ``truncated``, never raised. The
+  walk is also the fast path: a message it is not asked to keep costs one ``struct.unpack_from``
+  (~1 us) and is never decoded. A zstd-compressed file is decompressed as a stream while it is
+  walked (nothing is written to disk); a zstd-compressed message is decompressed after it is
+  walked.
+* **sqlite3**: rosbags' ``AnyReader`` (which reads every rosbag2 storage), in record-time
+  order. sqlite3 is transactional: a killed writer leaves a consistent database, which is read
+  without ``metadata.yaml`` too.
 
 Decoding is the caller's choice: :meth:`BagContents.deserialize` (rosbags' typestore, with the
 bag's own message definitions for types it does not know), or the vectorised
@@ -24,19 +34,23 @@ the studies read) come from :func:`esd_ros.bags.signals.load_signals`, built on 
 Only the bag is trusted: the scenario comes from /scenario, the tip from /ee_pose header stamps
 (not record times), so a bag recorded by anyone with the same topics can be judged.
 
-The bag's own checksums are checked on the way (:class:`Integrity`): each chunk's CRC-32 of its
-uncompressed records, and each file's data-section CRC-32 (every byte from the magic to the
-DataEnd record). A CRC of 0 means "not computed" in MCAP (rosbags writes 0): it is counted as
-not recorded, never as a mismatch. A mismatch, or a complete chunk that does not decompress, is
-an integrity problem, reported with the file and byte offset; the chunk's messages are still
-read when it decompresses (the caller decides what a problem means). The summary section, which
-the walk does not use, is not checked.
+The bag's own checksums are checked on the way (:class:`Integrity`). In MCAP: each chunk's
+CRC-32 of its uncompressed records, and each file's data-section CRC-32 (every byte from the
+magic to the DataEnd record; of a compressed file, the bytes after decompression). A CRC of 0
+means "not computed" in MCAP (rosbags writes 0): it is counted as not recorded, never as a
+mismatch. A mismatch, or a complete chunk (or a compressed file or message) that does not
+decompress, is an integrity problem, reported with the file and byte offset; the chunk's
+messages are still read when it decompresses (the caller decides what a problem means). The
+summary section, which the walk does not use, is not checked. sqlite3 has no checksums at all:
+what can be checked is the database's structure (SQLite's ``PRAGMA quick_check``) and the message
+count ``metadata.yaml`` lists, and :meth:`Integrity.describe` says so.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Collection, Generator, Iterator, Sequence
-from dataclasses import dataclass, field
+import contextlib
+from dataclasses import dataclass, field, replace
 import enum
 import functools
 from io import BytesIO
@@ -51,15 +65,39 @@ from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.records import Channel, Schema
 import numpy as np
+from rosbags.interfaces import Connection, MessageDefinitionFormat
 from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
 import yaml
 
 from esd_ros.contract.errors import EsdError
+from esd_ros.contract.topics import DECIMATED_TOPICS_KEY, split_namespace
 from esd_ros.contract.units import NS_PER_S
 
 MCAP_MAGIC = b'\x89MCAP0\r\n'
 METADATA_FILE = 'metadata.yaml'
 MCAP_SUFFIX = '.mcap'
+SQLITE3_SUFFIX = '.db3'
+# metadata.yaml storage_identifier values this reader reads (rosbag2's plugin names).
+MCAP_STORAGE = 'mcap'
+SQLITE3_STORAGE = 'sqlite3'
+STORAGE_SUFFIXES = {MCAP_STORAGE: MCAP_SUFFIX, SQLITE3_STORAGE: SQLITE3_SUFFIX}
+# metadata.yaml compression_mode (rosbag2 writes upper case, rosbags lower case; '' or NONE:
+# none, and MCAP chunk compression is not listed there at all) and the one format rosbag2 and
+# rosbags both write.
+FILE_COMPRESSION = 'file'
+MESSAGE_COMPRESSION = 'message'
+NO_COMPRESSION = ('', 'none')
+ZSTD_FORMAT = 'zstd'
+# SQLite's answer to PRAGMA quick_check when the database's structure is sound.
+SQLITE_CHECK_OK = 'ok'
+# Read a decompressing stream in pieces of at most this many bytes: a record length damaged to
+# a huge number then costs what the file really holds, not an allocation of that length.
+_STREAM_READ_BYTES = 1 << 24
+# The longest zstd frame header (magic, descriptor, window, dictionary id, content size).
+_ZSTD_FRAME_HEADER_MAX_BYTES = 18
+# rosbag2 concatenates the IDL definitions of a type and its dependencies behind this line.
+_IDL_SEPARATOR = '=' * 80 + '\n'
+_IDL_PREFIX = 'IDL: '
 CDR_ENCODING = 'cdr'
 STRING_TYPE = 'std_msgs/msg/String'
 TYPESTORE = Stores.ROS2_KILTED
@@ -144,13 +182,20 @@ class TopicRecords:
 
 @dataclass
 class Integrity:
-    """What the bag's own CRCs say, over one pass (every file of the bag)."""
+    """What the bag's own checks say (CRCs in MCAP), over one pass (every file of the bag)."""
 
     chunks: int = 0                  # complete chunks read
     chunks_with_crc: int = 0         # of them, with a CRC recorded (and so checked)
     data_sections: int = 0           # files whose DataEnd record was read
     data_sections_with_crc: int = 0  # of them, with a data-section CRC recorded (checked)
     problems: list[str] = field(default_factory=list)  # mismatches, chunks not decompressing
+    storage: str = MCAP_STORAGE      # metadata.yaml storage_identifier
+    structure_checks: int = 0        # sqlite3 files whose structure SQLite checked
+    unchecked_files: int = 0         # sqlite3 files not checked (compressed: rosbags opens them)
+    decompressed_files: int = 0      # files stored zstd-compressed (compression_mode FILE)
+    file_checksums: int = 0          # of them, with a zstd content checksum (checked on the way)
+    message_compression: str = ''    # the format of each message's compression (MESSAGE)
+    count_checked: bool = False      # the message count was compared with metadata.yaml's
 
     @property
     def intact(self) -> bool:
@@ -158,7 +203,40 @@ class Integrity:
         return not self.problems
 
     def describe(self) -> str:
-        """:return: one line: what was checked and what was not recorded."""
+        """:return: one line: what was checked and what was not recorded, or cannot be."""
+        parts = (self._mcap_parts() if self.storage == MCAP_STORAGE
+                 else self._database_parts())
+        if self.decompressed_files:
+            checksums = ('its zstd checksum checked' if self.file_checksums
+                         == self.decompressed_files == 1 else 'zstd checksums checked'
+                         if self.file_checksums == self.decompressed_files
+                         else 'without a zstd checksum' if not self.file_checksums
+                         else f'{self.file_checksums} with a zstd checksum, checked')
+            parts.append(f'{_count(self.decompressed_files, "zstd-compressed file")} '
+                         f'decompressed first ({checksums}; byte offsets are in the '
+                         'decompressed file)')
+        if self.message_compression:
+            parts.append(f'each message {self.message_compression}-compressed (decompressed '
+                         'one by one)')
+        if self.problems:
+            parts.append(f'{len(self.problems)} problems')
+        return ', '.join(parts)
+
+    def _database_parts(self) -> list[str]:
+        """:return: what a storage without checksums (sqlite3) allowed to check."""
+        parts = [f'{self.storage} storage has no CRCs (none checked)']
+        if self.structure_checks:
+            parts.append(f'database structure checked by SQLite (PRAGMA quick_check) in '
+                         f'{_count(self.structure_checks, "file")}')
+        if self.unchecked_files:
+            parts.append(f'structure of {_count(self.unchecked_files, "compressed file")} not '
+                         'checked')
+        if self.count_checked:
+            parts.append(f'message count checked against {METADATA_FILE}')
+        return parts
+
+    def _mcap_parts(self) -> list[str]:
+        """:return: what the MCAP CRCs allowed to check (the line of an uncompressed bag)."""
         parts = []
         if self.chunks:
             if self.chunks_with_crc == self.chunks:
@@ -174,9 +252,12 @@ class Integrity:
             parts.append('data-section CRC checked')
         else:
             parts.append('data-section CRC not recorded')
-        if self.problems:
-            parts.append(f'{len(self.problems)} problems')
-        return ', '.join(parts)
+        return parts
+
+
+def _count(number: int, noun: str) -> str:
+    """:return: e.g. '1 file', '2 files'."""
+    return f'{number} {noun}{"" if number == 1 else "s"}'
 
 
 @dataclass
@@ -190,6 +271,9 @@ class BagContents:
     truncation: str | None                   # what is missing, when truncated
     reader: BagReader
     integrity: Integrity = field(default_factory=Integrity)
+    # Topics the recorder wrote only every N-th message of (metadata.yaml custom_data): fewer
+    # messages there than were sent is by design, not a loss.
+    decimated_topics: frozenset[str] = frozenset()
 
     @property
     def message_counts(self) -> dict[str, int]:
@@ -224,17 +308,30 @@ class _FileState:
 
 
 class BagReader:
-    """Read rosbag2 MCAP directories (closed or not) and bare .mcap files, record by record."""
+    """Read rosbag2 directories (MCAP or sqlite3, closed or not) and bare .mcap files."""
 
-    def __init__(self, path: Path | str) -> None:
+    def __init__(self, path: Path | str, *, namespace: str | None = None) -> None:
         """
         Find the bag's files and metadata (nothing is read yet).
 
+        Topics are named as in the topic table: a graph run in a namespace records
+        ``/arm1/ee_pose``, which this reader names ``/ee_pose`` (:attr:`namespace` says which
+        graph; :attr:`namespaces` lists every graph whose topics the bag holds).
+
         :param path: a bag directory or a .mcap file.
-        :raises BagReadError: when there is no bag at ``path`` or it is not MCAP.
+        :param namespace: the graph to read (``/arm1``); None: the first one whose topics
+            appear (a bag holds one graph, normally).
+        :raises BagReadError: when there is no bag at ``path``, or its storage or compression
+            is one this reader does not read.
         """
         self.path = Path(path)
+        self.namespace: str | None = namespace
+        self.namespaces: set[str] = set()
+        self._table_names: dict[str, str] = {}   # recorded name -> the table's name
         self.metadata: dict[str, Any] | None = None
+        self.storage = MCAP_STORAGE
+        self.file_compression = ''      # 'zstd': every file is compressed (compression FILE)
+        self.message_compression = ''   # 'zstd': every message is compressed (MESSAGE)
         if not self.path.exists():
             raise BagReadError(f'{self.path}: no such bag')
         if self.path.is_file():
@@ -245,13 +342,24 @@ class BagReader:
         elif (self.path / METADATA_FILE).is_file():
             self.layout = BagLayout.DIRECTORY
             self.metadata = _load_metadata(self.path / METADATA_FILE)
-            self.files = _files_from_metadata(self.path, self.metadata)
+            self.storage = str(self.metadata.get('storage_identifier', MCAP_STORAGE))
+            compression = _compression(self.path / METADATA_FILE, self.metadata)
+            if compression == FILE_COMPRESSION:
+                self.file_compression = ZSTD_FORMAT
+            elif compression == MESSAGE_COMPRESSION:
+                self.message_compression = ZSTD_FORMAT
+            self.files = _files_from_metadata(self.path, self.metadata, self.storage)
         else:
             self.layout = BagLayout.DIRECTORY_WITHOUT_METADATA
             self.files = sorted(self.path.glob(f'*{MCAP_SUFFIX}'))
             if not self.files:
+                # A killed sqlite3 writer leaves its databases (committed transactions only).
+                self.files = sorted(self.path.glob(f'*{SQLITE3_SUFFIX}'))
+                self.storage = SQLITE3_STORAGE
+            if not self.files:
                 raise BagReadError(
-                    f'{self.path}: no {METADATA_FILE} and no {MCAP_SUFFIX} file: not a bag'
+                    f'{self.path}: no {METADATA_FILE} and no {MCAP_SUFFIX} or {SQLITE3_SUFFIX} '
+                    'file: not a bag'
                 )
         self._metadata_topics = _topics_from_metadata(self.metadata)
         self._topics: dict[str, TopicInfo] = {}
@@ -261,7 +369,30 @@ class BagReader:
         self._typestore = _shared_typestore()
         self._private_typestore = False
         self.truncation: str | None = None
-        self.integrity = Integrity()
+        self.integrity = Integrity(storage=self.storage)
+
+    def _table_name(self, recorded: str) -> str:
+        """
+        Name a recorded topic as the topic table does, for the graph being read.
+
+        :param recorded: the topic's name in the bag.
+        :return: the table's name for the chosen graph's topics, else the recorded name.
+        """
+        name = self._table_names.get(recorded)
+        if name is not None:
+            return name
+        name = recorded
+        split = split_namespace(recorded)
+        if split is not None:
+            namespace, table_name = split
+            self.namespaces.add(namespace)
+            if self.namespace is None:
+                self.namespace = namespace
+            taken = table_name in self._table_names.values()
+            if namespace == self.namespace and not taken:
+                name = table_name
+        self._table_names[recorded] = name
+        return name
 
     @property
     def topics(self) -> dict[str, TopicInfo]:
@@ -330,6 +461,8 @@ class BagReader:
                 log_times_ns=log_times.astype(np.int64),
                 data=kept.get(name, []),
             )
+        custom = (self.metadata or {}).get('custom_data') or {}
+        decimated = str(custom.get(DECIMATED_TOPICS_KEY, ''))
         return BagContents(
             path=self.path,
             layout=self.layout,
@@ -338,6 +471,7 @@ class BagReader:
             truncation=self.truncation,
             reader=self,
             integrity=self.integrity,
+            decimated_topics=frozenset(topic for topic in decimated.split(',') if topic),
         )
 
     def has_leading_stamp(self, type_name: str) -> bool:
@@ -388,7 +522,9 @@ class BagReader:
         encoding, text = definition
         try:
             if encoding == 'ros2idl':
-                types = get_types_from_idl(text)
+                types = {}
+                for idl in _idl_parts(text):
+                    types.update(get_types_from_idl(idl))
             else:
                 types = get_types_from_msg(text, type_name)
             if not self._private_typestore:
@@ -411,31 +547,187 @@ class BagReader:
         nobody keeps are never copied.
         """
         self.truncation = None
-        self.integrity = Integrity()
+        self.integrity = Integrity(
+            storage=self.storage, message_compression=self.message_compression
+        )
         problems: list[str] = []
         if self.layout is BagLayout.DIRECTORY_WITHOUT_METADATA:
             problems.append(f'no {METADATA_FILE} (the writer did not close the bag)')
-        walked = 0
-        for file in self.files:
-            state = _FileState()
-            try:
-                with open(file, 'rb') as stream:
-                    cut = yield from self._walk_file(file, stream, state)
-            except OSError as err:
-                raise BagReadError(f'{file}: cannot read: {err}') from err
-            walked += state.messages
-            if cut:
-                problems.append(cut)
+        if self.storage != MCAP_STORAGE:
+            walked = yield from self._walk_rosbags()
+        else:
+            # Inline (not a helper generator): every message passes through each level.
+            walked = 0
+            for file in self.files:
+                state = _FileState()
+                try:
+                    with open(file, 'rb') as stream:
+                        if self.file_compression:
+                            cut = yield from self._walk_compressed_file(file, stream, state)
+                        else:
+                            size = os.fstat(stream.fileno()).st_size
+                            walk = self._walk_file(file, stream, state, size)
+                            if self.message_compression:
+                                walk = self._decompressed_messages(file, walk)
+                            cut = yield from walk
+                except OSError as err:
+                    raise BagReadError(f'{file}: cannot read: {err}') from err
+                walked += state.messages
+                if cut:
+                    problems.append(cut)
         listed = (self.metadata or {}).get('message_count')
+        self.integrity.count_checked = isinstance(listed, int)
         if isinstance(listed, int) and walked < listed:
             problems.append(f'{METADATA_FILE} lists {listed} messages, the files hold {walked}')
         self.truncation = '; '.join(problems) if problems else None
 
-    def _walk_file(
+    def _walk_compressed_file(
         self, file: Path, stream: BinaryIO, state: _FileState
     ) -> Generator[tuple[str, int, bytes, int, int], None, str | None]:
-        """Walk one MCAP file; return None when it is complete, else what is missing."""
-        size = os.fstat(stream.fileno()).st_size
+        """Walk a zstd-compressed MCAP file as it decompresses; return what is missing."""
+        import zstandard
+
+        if os.fstat(stream.fileno()).st_size == 0:
+            raise BagReadError(f'{file}: empty file (0 bytes): not a zstd-compressed MCAP file')
+        self.integrity.decompressed_files += 1
+        try:
+            # A frame may carry a checksum of its content (zstd checks it as it decompresses);
+            # rosbag2's and rosbags' compressors write none.
+            header = stream.read(_ZSTD_FRAME_HEADER_MAX_BYTES)
+            stream.seek(0)
+            if zstandard.get_frame_parameters(header).has_checksum:
+                self.integrity.file_checksums += 1
+        except zstandard.ZstdError as err:
+            raise BagReadError(f'{file}: not a zstd-compressed file: {err}') from err
+        reader = _FullReader(
+            zstandard.ZstdDecompressor().stream_reader(stream, read_across_frames=True)
+        )
+        name = file.name.removesuffix(f'.{self.file_compression}')
+        walk = self._walk_file(file.with_name(name), reader, state, None)
+        if self.message_compression:
+            walk = self._decompressed_messages(file, walk)
+        try:
+            cut = yield from walk
+            if cut is None:
+                reader.read(1)   # past the footer, to the frame's end: where zstd checks it
+            return cut
+        except zstandard.ZstdError as err:
+            self.integrity.problems.append(
+                f'{file.name}: does not decompress after {reader.position} bytes: {err}')
+            return f'{file.name}: unreadable after {reader.position} decompressed bytes'
+
+    def _decompressed_messages(
+        self, file: Path, walk: Generator[tuple[str, int, bytes, int, int], None, str | None]
+    ) -> Generator[tuple[str, int, bytes, int, int], None, str | None]:
+        """Decompress each message a walk yields; count those that do not decompress."""
+        import zstandard
+
+        decompressor = zstandard.ZstdDecompressor()
+        failed = 0
+        first_failure = ''
+        while True:
+            try:
+                topic, log_time, buffer, start, end = next(walk)
+            except StopIteration as stop:
+                cut: str | None = stop.value
+                break
+            try:
+                # A frame without its content size (streamed) decompresses through an object.
+                data = decompressor.decompressobj().decompress(buffer[start:end])
+            except zstandard.ZstdError as err:
+                failed += 1
+                first_failure = first_failure or f'{topic} at record time {log_time} ns: {err}'
+                continue
+            yield topic, log_time, data, 0, len(data)
+        if failed:
+            self.integrity.problems.append(
+                f'{file.name}: {_count(failed, "message")} not decompressing (first: '
+                f'{first_failure}): not read')
+        return cut
+
+    def _walk_rosbags(self) -> Generator[tuple[str, int, bytes, int, int], None, int]:
+        """Read a storage without a record walker (sqlite3) with rosbags; return the count."""
+        from rosbags.highlevel import AnyReader, AnyReaderError
+
+        if self.file_compression:
+            self.integrity.unchecked_files += len(self.files)
+        else:
+            for file in self.files:
+                self._check_database(file)
+        # A closed bag is read through its metadata.yaml (which says what is compressed); the
+        # databases a killed writer left, file by file.
+        sources = [self.path] if self.metadata is not None else list(self.files)
+        walked = 0
+        try:
+            with AnyReader(sources, default_typestore=_shared_typestore()) as reader:
+                for connection in reader.connections:
+                    self._take_connection(connection)
+                for connection, log_time, data in reader.messages():
+                    walked += 1
+                    raw = data if type(data) is bytes else bytes(data)
+                    yield self._table_name(connection.topic), log_time, raw, 0, len(raw)
+        except AnyReaderError as err:
+            damage = ''.join(f' ({problem})' for problem in self.integrity.problems[:1])
+            raise BagReadError(
+                f'{self.path}: cannot open the {self.storage} bag: {err}{damage}') from err
+        except Exception as err:  # rosbags, its SQLite driver and zstd raise their own kinds
+            damage = ''.join(f' ({problem})' for problem in self.integrity.problems[:1])
+            raise BagReadError(
+                f'{self.path}: cannot read the {self.storage} bag: {err}{damage}') from err
+        return walked
+
+    def _check_database(self, file: Path) -> None:
+        """Run SQLite's structure check on one database file; a failure is a problem."""
+        import sqlite3
+
+        try:
+            # immutable: read as it is, with no lock and no journal recovery (a read-only look).
+            with contextlib.closing(
+                sqlite3.connect(f'file:{file}?immutable=1', uri=True)
+            ) as database:
+                answers = [row[0] for row in database.execute('PRAGMA quick_check')]
+        except sqlite3.DatabaseError as err:
+            self.integrity.problems.append(f'{file.name}: not a readable SQLite database: {err}')
+            return
+        self.integrity.structure_checks += 1
+        if answers != [SQLITE_CHECK_OK]:
+            self.integrity.problems.append(
+                f'{file.name}: SQLite structure check failed: {"; ".join(map(str, answers))}')
+
+    def _take_connection(self, connection: Connection) -> None:
+        """Register a topic (and its message definition) from a rosbags connection."""
+        from rosbags.rosbag2.metadata import dump_qos_v9
+
+        definition = connection.msgdef
+        if (definition.format is not MessageDefinitionFormat.NONE
+                and connection.msgtype not in self._schema_text):
+            encoding = ('ros2idl' if definition.format is MessageDefinitionFormat.IDL
+                        else 'ros2msg')
+            self._schema_text[connection.msgtype] = (encoding, definition.data)
+        name = self._table_name(connection.topic)
+        if name in self._topics:
+            return
+        info = self._metadata_topics.get(connection.topic)
+        if info is None:
+            extension = connection.ext
+            info = TopicInfo(
+                name=connection.topic,
+                type_name=connection.msgtype,
+                encoding=str(getattr(extension, 'serialization_format', CDR_ENCODING)),
+                offered_qos=_parse_qos_profiles(
+                    dump_qos_v9(list(getattr(extension, 'offered_qos_profiles', [])))),
+            )
+        self._topics[name] = replace(info, name=name)
+
+    def _walk_file(
+        self, file: Path, stream: BinaryIO | _FullReader, state: _FileState, size: int | None
+    ) -> Generator[tuple[str, int, bytes, int, int], None, str | None]:
+        """
+        Walk one MCAP file; return None when it is complete, else what is missing.
+
+        ``size`` is the file's size, None when it is unknown (a decompressing stream): then a
+        record is read as far as the stream goes.
+        """
         if size == 0:
             raise BagReadError(f'{file}: empty file (0 bytes): not an MCAP file')
         magic = stream.read(len(MCAP_MAGIC))
@@ -452,8 +744,11 @@ class BagReader:
             if len(prefix) < _RECORD_PREFIX.size:
                 return f'{file.name}: cut at byte {offset}, inside a record header'
             opcode, length = _RECORD_PREFIX.unpack(prefix)
-            available = size - offset - _RECORD_PREFIX.size
-            body = stream.read(min(length, max(available, 0)))
+            if size is None:
+                body = stream.read(length)
+            else:
+                available = size - offset - _RECORD_PREFIX.size
+                body = stream.read(min(length, max(available, 0)))
             if opcode == _OP_DATA_END and len(body) == length:
                 self._check_data_section(file, offset, body, data_crc)
             else:
@@ -578,10 +873,11 @@ class BagReader:
         except (McapError, struct.error, UnicodeDecodeError) as err:
             raise BagReadError(f'{file}: malformed MCAP {_opcode_name(opcode)} record') from err
         state.channels[channel.id] = channel
-        state.topic_of[channel.id] = channel.topic
-        if channel.topic not in self._topics:
+        name = self._table_name(channel.topic)
+        state.topic_of[channel.id] = name
+        if name not in self._topics:
             schema = state.schemas.get(channel.schema_id)
-            self._topics[channel.topic] = self._topic_info(channel, schema)
+            self._topics[name] = replace(self._topic_info(channel, schema), name=name)
 
     def _topic_info(self, channel: Channel, schema: Schema | None) -> TopicInfo:
         from_metadata = self._metadata_topics.get(channel.topic)
@@ -692,25 +988,90 @@ def _load_metadata(path: Path) -> dict[str, Any]:
     info = data.get('rosbag2_bagfile_information') if isinstance(data, dict) else None
     if not isinstance(info, dict):
         raise BagReadError(f'{path}: rosbag2_bagfile_information: missing')
-    storage = info.get('storage_identifier', 'mcap')
-    if storage != 'mcap':
+    storage = info.get('storage_identifier', MCAP_STORAGE)
+    if storage not in STORAGE_SUFFIXES:
         raise BagReadError(
-            f'{path}: storage_identifier: {storage!r}: only MCAP bags can be read'
+            f'{path}: storage_identifier: {storage!r}: only {" and ".join(STORAGE_SUFFIXES)} '
+            'bags can be read'
         )
     return info
 
 
-def _files_from_metadata(directory: Path, metadata: dict[str, Any]) -> list[Path]:
+def _compression(path: Path, metadata: dict[str, Any]) -> str:
+    """
+    Return how a closed bag is compressed, from its metadata.
+
+    :param path: the metadata file (for the message).
+    :param metadata: its rosbag2_bagfile_information.
+    :return: '' (none, or MCAP chunks), FILE_COMPRESSION or MESSAGE_COMPRESSION.
+    :raises BagReadError: for a mode or format this reader cannot decompress.
+    """
+    mode = str(metadata.get('compression_mode') or '').lower()
+    if mode in NO_COMPRESSION:
+        return ''
+    if mode not in (FILE_COMPRESSION, MESSAGE_COMPRESSION):
+        raise BagReadError(f'{path}: compression_mode: {mode!r}: unknown (FILE, MESSAGE or '
+                           'none)')
+    compression_format = str(metadata.get('compression_format') or '').lower()
+    if compression_format != ZSTD_FORMAT:
+        raise BagReadError(f'{path}: compression_format: {compression_format!r}: only '
+                           f'{ZSTD_FORMAT} can be decompressed')
+    return mode
+
+
+def _files_from_metadata(directory: Path, metadata: dict[str, Any], storage: str) -> list[Path]:
     names = metadata.get('relative_file_paths') or []
     files = [directory / str(name) for name in names]
     missing = [str(file) for file in files if not file.is_file()]
     if missing:
         raise BagReadError(f'{directory}: relative_file_paths: missing {", ".join(missing)}')
+    suffix = STORAGE_SUFFIXES[storage]
     if not files:
-        files = sorted(directory.glob(f'*{MCAP_SUFFIX}'))
+        files = sorted(directory.glob(f'*{suffix}'))
     if not files:
-        raise BagReadError(f'{directory}: no {MCAP_SUFFIX} file in the bag')
+        raise BagReadError(f'{directory}: no {suffix} file in the bag')
     return files
+
+
+def _idl_parts(text: str) -> list[str]:
+    """
+    Split a ros2idl schema into its IDL documents.
+
+    :param text: one IDL, or rosbag2's concatenation (a separator line and ``IDL: <type>``
+        before each type's IDL).
+    :return: the IDL documents.
+    """
+    if not text.startswith(_IDL_SEPARATOR + _IDL_PREFIX):
+        return [text]
+    return [part.split('\n', 1)[1] if '\n' in part else ''
+            for part in text.split(_IDL_SEPARATOR)[1:]]
+
+
+class _FullReader:
+    """A stream whose ``read(n)`` gives n bytes unless it ends, read in bounded pieces."""
+
+    def __init__(self, stream: Any) -> None:
+        self._stream = stream
+        self.position = 0
+
+    def read(self, size: int) -> bytes:
+        """
+        Read up to ``size`` bytes: fewer only at the end of the stream.
+
+        :param size: how many bytes.
+        :return: the bytes.
+        """
+        pieces = []
+        remaining = size
+        while remaining > 0:
+            piece = self._stream.read(min(remaining, _STREAM_READ_BYTES))
+            if not piece:
+                break
+            pieces.append(piece)
+            remaining -= len(piece)
+        data = b''.join(pieces)
+        self.position += len(data)
+        return data
 
 
 def _parse_qos_profiles(value: Any) -> tuple[dict[str, Any], ...]:

@@ -13,6 +13,13 @@ tip of a bag whose /ee_pose is not a PoseStamped cannot be read at all. Any othe
 absent or of another type is None, with a note that says why (the callers report the notes).
 
 Physics uses header stamps, never record times.
+
+Pairing two series. In lockstep every node stamps its output with the tick it computed it for,
+so the samples of one tick share a stamp and :meth:`TimeSeries.at` pairs them exactly. In
+realtime each node stamps with its own clock when its timer fires, so no two topics share a
+stamp; :func:`latest_at_or_before` (and :meth:`TimeSeries.latest`) pairs each sample with the
+latest sample of another topic at or before it, the one a subscriber had received by then,
+within a bound (an input older than its node's input timeout is not used by that node).
 """
 
 from __future__ import annotations
@@ -53,6 +60,30 @@ VECTOR_WIDTH = 3
 # The topics load_signals decodes (their messages must be kept whole, Keep.DATA).
 SIGNAL_TOPICS = (SCENARIO, EE_POSE, EE_TWIST, SAFE_TWIST, DESIRED_TWIST, REFERENCE,
                  REFERENCE_PATH)
+
+
+def latest_at_or_before(
+    query_ns: np.ndarray, stamps_ns: np.ndarray, max_age_ns: int
+) -> np.ndarray:
+    """
+    Pair each query stamp with the latest stamp at or before it, no older than a bound.
+
+    :param query_ns: (M,) stamps to pair (ns), any order.
+    :param stamps_ns: (N,) stamps to pair them with (ns), increasing (ties: the last is taken).
+    :param max_age_ns: the largest ``query - stamp`` accepted (ns), >= 0.
+    :return: (M,) int64 index into ``stamps_ns`` per query stamp, -1 where none qualifies.
+    :raises ValueError: for a negative bound.
+    """
+    if max_age_ns < 0:
+        raise ValueError(f'latest_at_or_before: max_age_ns must be >= 0, got {max_age_ns}')
+    query = np.asarray(query_ns, dtype=np.int64).reshape(-1)
+    stamps = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
+    if stamps.size == 0:
+        return np.full(query.size, -1, dtype=np.int64)
+    index = np.searchsorted(stamps, query, side='right').astype(np.int64) - 1
+    found = index >= 0
+    found &= query - stamps[np.maximum(index, 0)] <= max_age_ns
+    return np.where(found, index, -1)
 
 
 @dataclass(frozen=True)
@@ -131,6 +162,18 @@ class TimeSeries:
             return np.zeros(len(stamps), dtype=bool), np.zeros((0, self.width))
         index = np.minimum(np.searchsorted(self.stamps_ns, stamps), len(self.stamps_ns) - 1)
         mask = self.stamps_ns[index] == stamps
+        return mask, self.values[index[mask]]
+
+    def latest(self, stamps_ns: np.ndarray, max_age_ns: int) -> tuple[np.ndarray, np.ndarray]:
+        """
+        Look a series of increasing stamps up at given stamps: the latest sample at or before.
+
+        :param stamps_ns: (M,) stamps.
+        :param max_age_ns: how much older than the stamp looked up a sample may be (ns).
+        :return: a mask (M,) of the stamps paired, and the values (mask.sum(), k).
+        """
+        index = latest_at_or_before(stamps_ns, self.stamps_ns, max_age_ns)
+        mask = index >= 0
         return mask, self.values[index[mask]]
 
 
@@ -289,6 +332,7 @@ __all__ = [
     'RunSignals',
     'TimeSeries',
     'keep_signals',
+    'latest_at_or_before',
     'load_signals',
     'typed_records',
 ]

@@ -12,15 +12,20 @@ defines them, so a bag altered after it was written is detected (``mcap``'s read
 and their indexes out: it writes each closed chunk into a staging buffer at the file offsets it
 would have had, the chunk CRC is set there, and the buffer goes to the file.
 
+QoS: each topic records the profiles its publishers offer (:meth:`BagWriter.add_topic`, one per
+publisher, every policy), in the MCAP channel and in metadata.yaml, as rosbag2 does.
+
 Durability: rosbags keeps a chunk in memory until it reaches 1 MiB and writes the MCAP summary
 and metadata.yaml only at close. Here the pending chunk is also closed and flushed to the OS
 every ``flush_period_s`` (default 0.25 s of wall time) or at ``max_chunk_bytes``, whichever
 comes first, so a writer killed with SIGKILL loses at most that much: the MCAP is readable up to
 the last flushed chunk (see :mod:`esd_ros.bags.reader` for reading such a truncated bag).
+:meth:`BagWriter.flush` hands everything written so far to the OS at once.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 import enum
 from io import BytesIO
 import os
@@ -28,7 +33,7 @@ from pathlib import Path
 import struct
 import threading
 import time
-from typing import Final, Literal, Protocol, cast
+from typing import Final, Literal, Protocol, TypeVar, cast
 import zlib
 
 from rosbags.interfaces import (
@@ -43,9 +48,11 @@ from rosbags.interfaces import (
 from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
 from rosbags.rosbag2.storage_mcap import McapWriter
 from rosbags.typesys import Stores, get_typestore
+from rosbags.typesys.store import Typestore
 
 from esd_ros.contract.choices import parse_choice
 from esd_ros.contract.errors import EsdError
+from esd_ros.contract.units import NS_PER_S
 
 BAG_FORMAT_VERSION: Final[Literal[9]] = 9
 TYPESTORE = Stores.ROS2_KILTED
@@ -67,11 +74,12 @@ _RECORD_PREFIX = struct.Struct('<BQ')
 _CRC = struct.Struct('<I')
 _CHUNK_CRC_OFFSET = _RECORD_PREFIX.size + 3 * 8
 _DATA_END_OPCODE = 0x0F
-# The QoS policies rosbags' metadata names (rclpy's enums use the same member names); any
-# other value is written as the system default, as rosbag2 does.
-_HISTORIES = {name: QosHistory[name] for name in ('KEEP_LAST', 'KEEP_ALL')}
-_RELIABILITIES = {name: QosReliability[name] for name in ('RELIABLE', 'BEST_EFFORT')}
-_DURABILITIES = {name: QosDurability[name] for name in ('TRANSIENT_LOCAL', 'VOLATILE')}
+# rosbags' QoS enums and rclpy's have the same member names (SYSTEM_DEFAULT, KEEP_LAST,
+# UNKNOWN, ...): a policy is carried over by name, and one rosbags does not know is written as
+# UNKNOWN. An offered profile from the ROS graph has history UNKNOWN and depth 0 (DDS does not
+# announce them), and rosbag2 writes it so.
+_INFINITE_NS = _INFINITE_DURATION.sec * NS_PER_S + _INFINITE_DURATION.nsec
+PolicyT = TypeVar('PolicyT', QosHistory, QosReliability, QosDurability, QosLiveliness)
 
 
 class Compression(enum.Enum):
@@ -88,6 +96,15 @@ class Compression(enum.Enum):
         :raises ValueError: naming the accepted values.
         """
         return parse_choice(cls, text, 'compression')
+
+
+def load_typestore() -> Typestore:
+    """
+    Give the typestore bags are written with (rosbags builds it once per process, ~0.1 s).
+
+    :return: rosbags' ROS 2 typestore.
+    """
+    return get_typestore(TYPESTORE)
 
 
 class BagPathError(EsdError, ValueError):
@@ -111,6 +128,13 @@ def check_bag_path(path: Path) -> None:
         raise BagPathError(f'bag path {path}: {nearest} is not a writable directory')
 
 
+class DurationLike(Protocol):
+    """A duration as rclpy's Duration has it."""
+
+    @property
+    def nanoseconds(self) -> int: ...
+
+
 class QosLike(Protocol):
     """What the writer reads of a QoS profile (an rclpy QoSProfile; rclpy is not imported)."""
 
@@ -127,19 +151,54 @@ class QosLike(Protocol):
     @property
     def durability(self) -> enum.Enum: ...
 
+    @property
+    def deadline(self) -> DurationLike: ...
+
+    @property
+    def lifespan(self) -> DurationLike: ...
+
+    @property
+    def liveliness(self) -> enum.Enum: ...
+
+    @property
+    def liveliness_lease_duration(self) -> DurationLike: ...
+
+    @property
+    def avoid_ros_namespace_conventions(self) -> bool: ...
+
+
+def _policy(kind: type[PolicyT], value: enum.Enum) -> PolicyT:
+    """:return: the rosbags policy of the same name, UNKNOWN when rosbags has none."""
+    return kind.__members__.get(value.name, kind.__members__['UNKNOWN'])
+
+
+def _rosbag_time(duration: DurationLike) -> QosTime:
+    """
+    Convert a QoS duration to rosbag2's.
+
+    :param duration: a deadline, lifespan or lease; 0 is rmw's "unspecified", which means the
+        default, infinite (a profile from the ROS graph says infinite).
+    :return: the duration; infinite as rosbag2 writes it (the largest representable time).
+    """
+    nanoseconds = duration.nanoseconds
+    if nanoseconds >= _INFINITE_NS or nanoseconds == 0:
+        return _INFINITE_DURATION
+    seconds, rest = divmod(nanoseconds, NS_PER_S)
+    return QosTime(sec=seconds, nsec=rest)
+
 
 def _rosbag_qos(profile: QosLike) -> Qos:
+    """:return: every policy of a profile, as rosbags (and rosbag2's metadata) write them."""
     return Qos(
-        history=_HISTORIES.get(profile.history.name, QosHistory.SYSTEM_DEFAULT),
+        history=_policy(QosHistory, profile.history),
         depth=profile.depth,
-        reliability=_RELIABILITIES.get(profile.reliability.name,
-                                       QosReliability.SYSTEM_DEFAULT),
-        durability=_DURABILITIES.get(profile.durability.name, QosDurability.SYSTEM_DEFAULT),
-        deadline=_INFINITE_DURATION,
-        lifespan=_INFINITE_DURATION,
-        liveliness=QosLiveliness.AUTOMATIC,
-        liveliness_lease_duration=_INFINITE_DURATION,
-        avoid_ros_namespace_conventions=False,
+        reliability=_policy(QosReliability, profile.reliability),
+        durability=_policy(QosDurability, profile.durability),
+        deadline=_rosbag_time(profile.deadline),
+        lifespan=_rosbag_time(profile.lifespan),
+        liveliness=_policy(QosLiveliness, profile.liveliness),
+        liveliness_lease_duration=_rosbag_time(profile.liveliness_lease_duration),
+        avoid_ros_namespace_conventions=bool(profile.avoid_ros_namespace_conventions),
     )
 
 
@@ -170,7 +229,7 @@ class BagWriter:
             )
         check_bag_path(path)
         self._path = path
-        self._typestore = get_typestore(TYPESTORE)
+        self._typestore = load_typestore()
         self._writer = Writer(path, version=BAG_FORMAT_VERSION, storage_plugin=StoragePlugin.MCAP)
         if compression is Compression.ZSTD:
             self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
@@ -198,20 +257,34 @@ class BagWriter:
         # rosbags' McapWriter, whose chunk and file this writer drives directly.
         return cast(McapWriter, self._writer.storage)
 
-    def add_topic(self, topic: str, type_name: str, qos: QosLike) -> Connection:
+    def add_topic(
+        self, topic: str, type_name: str, offered_qos: QosLike | Sequence[QosLike]
+    ) -> Connection:
         """
         Add a topic to the bag.
 
         :param topic: topic name.
         :param type_name: ROS 2 type name.
-        :param qos: the QoS it is recorded with (stored as the offered profile).
+        :param offered_qos: the QoS its publishers offer, one profile per publisher (what
+            rosbag2 records as ``offered_qos_profiles``, and ``ros2 bag play`` republishes with).
         :return: the connection to write its messages to.
         """
+        profiles = offered_qos if isinstance(offered_qos, Sequence) else [offered_qos]
         with self._lock:
             return self._writer.add_connection(
                 topic, type_name, typestore=self._typestore,
-                offered_qos_profiles=[_rosbag_qos(qos)],
+                offered_qos_profiles=[_rosbag_qos(profile) for profile in profiles],
             )
+
+    def set_custom_data(self, key: str, value: str) -> None:
+        """
+        Record a key/value pair in metadata.yaml (``custom_data``, written at the close).
+
+        :param key: the key, e.g. ``esd_ros.decimated_topics``.
+        :param value: its value.
+        """
+        with self._lock:
+            self._writer.set_custom_data(key, value)
 
     def write(self, connection: Connection, time_ns: int, serialized: bytes) -> None:
         """
@@ -262,6 +335,12 @@ class BagWriter:
             writer.min_timestamp = time_ns
         if time_ns > writer.max_timestamp:
             writer.max_timestamp = time_ns
+
+    def flush(self) -> None:
+        """Close the pending chunk and hand the file to the OS now (a SIGKILL then loses none)."""
+        with self._lock:
+            if not self._closed:
+                self._flush(self._storage(), time.monotonic())
 
     def flush_if_due(self) -> None:
         """Flush the pending chunk if the flush period has passed (call from a timer)."""

@@ -53,6 +53,22 @@ def _bounded_float(text: str, *, allow_zero: bool) -> float:
     return value
 
 
+def namespace_argument(text: str) -> str:
+    """
+    Parse a ROS namespace (argparse type).
+
+    :param text: the argument, e.g. ``/arm1``.
+    :return: the absolute namespace.
+    :raises argparse.ArgumentTypeError: naming what is wrong with it.
+    """
+    from esd_ros.contract.topics import NamespaceError, parse_namespace
+
+    try:
+        return parse_namespace(text)
+    except NamespaceError as err:
+        raise argparse.ArgumentTypeError(str(err)) from err
+
+
 def positive_float(text: str) -> float:
     """
     Parse a finite number > 0 (argparse type).

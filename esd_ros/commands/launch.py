@@ -17,6 +17,7 @@ from esd_ros.commands.common import (
     check_run_input,
     discard_unrun_bag,
     error,
+    namespace_argument,
     one_line,
     positive_float,
     print_verdict,
@@ -183,6 +184,7 @@ def command_launch(args: argparse.Namespace) -> int:
         log_dir=Path(args.log_dir) if args.log_dir else None,
         liveness_timeout_s=args.liveness_timeout,
         faults=tuple(faults),
+        namespace=args.namespace,
     )
     print(f'{effective.name}: launching 5 node processes ({mode.value}); '
           f'logs in {options.logs}; liveness timeout {options.liveness_timeout:g} s', flush=True)
@@ -234,6 +236,10 @@ def register(commands: argparse._SubParsersAction) -> None:
         '(the verdict of what was recorded is still printed), 130 interrupted.',
     )
     add_run_arguments(launch, default_mode='realtime')
+    launch.add_argument('--namespace', type=namespace_argument, default='/', metavar='NS',
+                        help='run every node (and so every topic) in this ROS namespace, e.g. '
+                        '/arm1: graphs in different namespaces share a domain without '
+                        'cross-talk; in lockstep /clock is remapped into it (default /)')
     launch.add_argument('--log-dir', default=None,
                         help="directory of the nodes' log files (default: <bag>-logs)")
     launch.add_argument('--liveness-timeout', type=positive_float,

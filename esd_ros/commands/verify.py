@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from esd_ros.commands.common import EXIT_BAD_INPUT, error
+from esd_ros.commands.common import EXIT_BAD_INPUT, error, namespace_argument
 
 
 def command_verify(args: argparse.Namespace) -> int:
@@ -16,7 +16,7 @@ def command_verify(args: argparse.Namespace) -> int:
 
     try:
         scenario = load_scenario(args.scenario) if args.scenario else None
-        report = verify_bag(Path(args.bag), scenario=scenario)
+        report = verify_bag(Path(args.bag), scenario=scenario, namespace=args.namespace)
     except (BagReadError, ScenarioError) as err:
         if args.json:
             print(json.dumps({'source': args.bag, 'error': str(err), 'verdict': 'UNREADABLE',
@@ -55,4 +55,7 @@ def register(commands: argparse._SubParsersAction) -> None:
                         help='judge against this scenario file (or bundled name); when it '
                         "differs from the bag's /scenario the run is judged against both and "
                         'the verdict is at least UNVERIFIABLE')
+    verify.add_argument('--namespace', type=namespace_argument, default=None, metavar='NS',
+                        help='judge the graph of this ROS namespace (e.g. /arm1), for a bag that '
+                        "holds several; default: the bag's one graph")
     verify.set_defaults(handler=command_verify)

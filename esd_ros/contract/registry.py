@@ -190,6 +190,7 @@ def expected_endpoints(
     recorded: Collection[str] | None = None,
     recorder: str = RECORDER,
     clock_readers: Collection[str] = (),
+    sim_clock: bool = True,
 ) -> dict[str, Endpoints]:
     """
     List the publishers and subscriptions a set of registry nodes creates, per topic.
@@ -202,6 +203,8 @@ def expected_endpoints(
         its registry inputs, else none).
     :param recorder: the node expected on ``recorded``; ANY_NODE: any node may be it.
     :param clock_readers: the nodes whose clock reads /clock (lockstep: use_sim_time).
+    :param sim_clock: whether the plant publishes /clock (lockstep); in realtime it does not,
+        and /clock is no link.
     :return: topic -> its expected endpoints, only topics with any; contract topics in the
         topic table's order, then /diagnostics.
     :raises KeyError: for a node the registry does not have.
@@ -209,21 +212,24 @@ def expected_endpoints(
     specs = [node_spec(name) for name in nodes]
     if recorded is None:
         recorded = node_spec(RECORDER).inputs if RECORDER in nodes else ()
-    linked = (*TOPICS, DIAGNOSTICS)
+    linked = tuple(topic for topic in (*TOPICS, DIAGNOSTICS) if sim_clock or topic != CLOCK)
     publishers: dict[str, list[str]] = {topic: [] for topic in linked}
     subscribers: dict[str, list[str]] = {topic: [] for topic in linked}
     for spec in specs:
         if spec.name == RECORDER:
             continue  # its subscriptions are ``recorded``
         for topic in spec.outputs:
-            publishers[topic].append(spec.name)
+            if topic in publishers:
+                publishers[topic].append(spec.name)
         for topic in spec.inputs:
-            subscribers[topic].append(spec.name)
+            if topic in subscribers:
+                subscribers[topic].append(spec.name)
         publishers[DIAGNOSTICS].append(spec.name)
     for topic in recorded:
         if topic in subscribers:
             subscribers[topic].append(recorder)
-    subscribers[CLOCK] += clock_readers
+    if sim_clock:
+        subscribers[CLOCK] += clock_readers
     return {
         topic: Endpoints(tuple(publishers[topic]), tuple(subscribers[topic]))
         for topic in linked if publishers[topic] or subscribers[topic]

@@ -58,11 +58,9 @@ import importlib.metadata
 import itertools
 import math
 import numbers
-from typing import Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
-import osqp
-import scipy.sparse as sparse
 
 from esd_ros.contract.choices import parse_choice
 from esd_ros.core.qp_exact import QpStatus, solve_validated
@@ -125,21 +123,33 @@ QUADPROG_CERTIFICATE_TOLERANCE = 1e-10
 # What quadprog's ValueError says when the constraints admit no point (its ierr == 1).
 QUADPROG_INFEASIBLE_MESSAGE = 'constraints are inconsistent'
 
-# OSQP stopped before meeting its tolerances, without detecting infeasibility. Its iterate still
-# names the active set in the degenerate corners where ADMM converges slowly.
-_UNCONVERGED_STATUSES = frozenset(
-    (
-        osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
-        osqp.SolverStatus.OSQP_MAX_ITER_REACHED,
-        osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED,
+if TYPE_CHECKING:
+    import osqp
+
+# OSQP (and scipy.sparse, for its matrices) are imported when an OSQP backend is created, not
+# with this module: the plant, controller and planner processes import the stages but never
+# solve a QP, and the import costs ~0.18 s of each one's start-up. The safety filter creates its
+# backends when it is built, so the import never falls into a control tick.
+
+
+def _osqp_statuses() -> tuple[frozenset, frozenset]:
+    """
+    Give OSQP's statuses that leave an iterate worth refining, and the infeasible ones.
+
+    Unconverged: OSQP stopped before meeting its tolerances, without detecting infeasibility;
+    its iterate still names the active set in the degenerate corners where ADMM converges
+    slowly.
+
+    :return: (unconverged, infeasible).
+    """
+    import osqp
+
+    status = osqp.SolverStatus
+    return (
+        frozenset((status.OSQP_SOLVED_INACCURATE, status.OSQP_MAX_ITER_REACHED,
+                   status.OSQP_TIME_LIMIT_REACHED)),
+        frozenset((status.OSQP_PRIMAL_INFEASIBLE, status.OSQP_PRIMAL_INFEASIBLE_INACCURATE)),
     )
-)
-_INFEASIBLE_STATUSES = frozenset(
-    (
-        osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE,
-        osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE,
-    )
-)
 
 
 class SolverKind(enum.Enum):
@@ -367,6 +377,10 @@ class OsqpBackend:
 
     def __init__(self) -> None:
         """Create the backend; :meth:`setup` creates the OSQP problem."""
+        import osqp
+
+        self._solved_status = osqp.SolverStatus.OSQP_SOLVED
+        self._unconverged_statuses, self._infeasible_statuses = _osqp_statuses()
         self._m = 0
         self._scale: float | None = None
         self._solver: osqp.OSQP | None = None
@@ -401,6 +415,9 @@ class OsqpBackend:
         :param m: Number of constraint rows, > 0.
         :return: The solver, with every row unbounded until the first update.
         """
+        import osqp
+        import scipy.sparse as sparse
+
         cost = sparse.identity(SPACE_DIM, format='csc', dtype=np.float64)
         # Built from (data, indices, indptr) with nonzero placeholders: converting a dense array
         # would drop zero entries, and later Ax updates must find all m * 3 entries stored.
@@ -484,9 +501,9 @@ class OsqpBackend:
             # OSQP rejected the data (e.g. overflowed bounds): no answer, never raise.
             return NoAnswer(NoAnswerStatus.FAILED, f'osqp: rejected the data: {err}')
         status = result.info.status_val
-        solved = status == osqp.SolverStatus.OSQP_SOLVED
-        if not (solved or status in _UNCONVERGED_STATUSES):
-            reason = (NoAnswerStatus.INFEASIBLE if status in _INFEASIBLE_STATUSES
+        solved = status == self._solved_status
+        if not (solved or status in self._unconverged_statuses):
+            reason = (NoAnswerStatus.INFEASIBLE if status in self._infeasible_statuses
                       else NoAnswerStatus.FAILED)
             return NoAnswer(reason, f'osqp: status {result.info.status!r}')
         z = result.x

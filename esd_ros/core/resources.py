@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 import os
 from pathlib import Path
 import sys
+from typing import Any
+
+from esd_ros.contract.errors import EsdError
 
 PACKAGE_NAME = 'esd_ros'
 SHARE_ENV_VAR = 'ESD_ROS_SHARE'
@@ -28,18 +32,22 @@ def _candidates() -> list[Path]:
     return candidates
 
 
+class ShareDirectoryError(EsdError, FileNotFoundError):
+    """The package's data files (config/, urdf/) are not where any install puts them."""
+
+
 def share_directory() -> Path:
     """
     Return the directory that holds config/, urdf/ and package.xml.
 
     :return: the first existing candidate (env override, source tree, ament prefix, sys.prefix).
-    :raises FileNotFoundError: when no candidate holds the package files.
+    :raises ShareDirectoryError: when no candidate holds the package files.
     """
     tried = _candidates()
     for candidate in tried:
         if (candidate / 'config').is_dir():
             return candidate
-    raise FileNotFoundError(
+    raise ShareDirectoryError(
         f'esd_ros share directory not found; looked in: {", ".join(str(p) for p in tried)}; '
         f'set {SHARE_ENV_VAR} to the directory holding config/'
     )
@@ -63,3 +71,27 @@ def parameters_file() -> Path:
 def urdf_file() -> Path:
     """:return: the endoscope URDF."""
     return share_directory() / 'urdf' / 'esd_endoscope.urdf'
+
+
+# A params file block key that matches a node of this name in any namespace (rcl matches a key
+# against the fully qualified node name: a bare ``planner`` would miss ``/arm1/planner``).
+ANY_NAMESPACE_PREFIX = '/**/'
+
+
+def parameter_blocks(document: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
+    """
+    Read a ROS 2 parameter file's blocks by node name.
+
+    :param document: the parsed YAML (keys ``/**/planner``, ``planner`` or ``/planner``).
+    :return: node name -> its ``ros__parameters``; blocks for other namespaces are left out.
+    """
+    blocks: dict[str, dict[str, Any]] = {}
+    for key, block in document.items():
+        name = str(key)
+        if name.startswith(ANY_NAMESPACE_PREFIX):
+            name = name[len(ANY_NAMESPACE_PREFIX):]
+        name = name.lstrip('/')
+        if '/' in name or not isinstance(block, Mapping):
+            continue
+        blocks[name] = dict(block.get('ros__parameters', {}))
+    return blocks

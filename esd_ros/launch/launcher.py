@@ -2,15 +2,15 @@
 The node graph as one OS process per node (what `esd launch` runs).
 
 Each node executable (``planner``, ``safety_filter``, ...) is started the way ``ros2 run`` would
-start it: ``<exe> --ros-args --params-file config/params.yaml -p scenario:=...``. The order is
-recorder, planner, safety_filter, velocity_controller, then endoscope_plant last, once a probe
-node in this process has seen every publisher and subscription of the others (no sleep: the
-probe polls the ROS graph with a deadline); the run starts with the plant's first state. The run
-ends when the duration has passed
-(realtime), when the plant has run its last tick and exited (lockstep), on Ctrl-C / SIGTERM, or
-when a node dies or goes quiet. Then the nodes are stopped in reverse order with SIGINT, SIGTERM
-and SIGKILL after timeouts; the recorder last, after the drain below, so nothing it received is
-lost.
+start it: ``<exe> --ros-args --params-file config/params.yaml -p scenario:=...``, with
+``-r __ns:=NS`` for ``--namespace``. The order is recorder, planner, safety_filter,
+velocity_controller, then endoscope_plant last, once a probe node in this process has seen every
+publisher and subscription of the others (no sleep: the probe polls the ROS graph with a
+deadline); the run starts with the plant's first state. The run ends when the duration has
+passed (realtime), when the plant has run its last tick and exited (lockstep), on Ctrl-C /
+SIGTERM, or when a node dies or goes quiet. Then the plant is stopped first and the other
+control nodes together, with SIGINT, SIGTERM and SIGKILL after timeouts; the recorder last,
+after the drain below, so nothing it received is lost.
 
 While the graph runs, every node's liveness is watched, not only its process: the per-tick output
 of each control node (its source timestamp, as the probe takes the newest sample), the growth of
@@ -76,9 +76,13 @@ from esd_ros.contract.topics import (
     JOINT_STATES,
     PLANNER,
     RECORDER,
+    ROOT_NAMESPACE,
     SAFE_TWIST,
     TOPICS,
     VELOCITY_CONTROLLER,
+    QosClass,
+    node_topic,
+    topic_spec,
 )
 from esd_ros.contract.units import NS_PER_S
 from esd_ros.core.defaults import DEFAULT_INPUT_TIMEOUT_S, DEFAULT_LIVENESS_TIMEOUT_S
@@ -96,6 +100,8 @@ ALPHA_NODES = tuple(spec.name for spec in NODES if spec.takes(RunParameter.ALPHA
 PROBE_NODE_NAME = 'esd_launch_probe'
 
 POLL_S = 0.05                    # s, how often the launcher looks at the graph and the children
+# A start-up (first process start to the plant's first state) longer than this is broken down.
+SLOW_STARTUP_S = 3.0
 RUN_POLL_S = 0.025               # s, how often it looks at the running graph (liveness, faults)
 # The node processes in /proc (state, scheduler times) and the bag's size: every this many polls.
 PROCESS_CHECK_POLLS = 2
@@ -316,6 +322,8 @@ class LaunchOptions:
     # periods of the rate.
     liveness_timeout_s: float = DEFAULT_LIVENESS_TIMEOUT_S
     faults: tuple[FaultSpec, ...] = ()  # injected during the run (safety reviews, tests)
+    # The ROS namespace of every node (and so of their topics): two graphs side by side.
+    namespace: str = ROOT_NAMESPACE
 
     @property
     def liveness_timeout(self) -> float:
@@ -459,6 +467,27 @@ def node_parameters(name: str, options: LaunchOptions) -> dict[str, Any]:
     return parameters
 
 
+def namespace_arguments(namespace: str, mode: RunMode) -> list[str]:
+    """
+    Give the ``--ros-args`` that put a node, and its topics, in a namespace.
+
+    The topics are relative (esd_ros.contract.topics.node_topic), so ``__ns`` moves them all
+    except /clock, which rclpy's time source reads absolute: a namespaced lockstep graph remaps
+    it into the namespace, or two lockstep graphs on one domain would share one sim clock.
+
+    :param namespace: an absolute ROS namespace; ``/`` adds nothing.
+    :param mode: the run mode (lockstep remaps /clock).
+    :return: the arguments, to follow ``--ros-args``.
+    """
+    if namespace == ROOT_NAMESPACE:
+        return []
+    arguments = ['-r', f'__ns:={namespace}']
+    if mode is RunMode.LOCKSTEP:
+        # A relative replacement resolves in the node's namespace: /arm1/clock.
+        arguments += ['-r', f'{CLOCK}:={CLOCK.lstrip("/")}']
+    return arguments
+
+
 def node_command(name: str, options: LaunchOptions) -> list[str]:
     """
     Build the command line of one node process.
@@ -475,8 +504,8 @@ def node_command(name: str, options: LaunchOptions) -> list[str]:
     else:
         program = [str(find_executable(name))]
     params_file = options.params_file if options.params_file is not None else parameters_file()
-    command = [*program, '--ros-args', '--params-file', str(params_file),
-               '--log-level', options.log_level]
+    command = [*program, '--ros-args', *namespace_arguments(options.namespace, options.mode),
+               '--params-file', str(params_file), '--log-level', options.log_level]
     for key, value in node_parameters(name, options).items():
         command += ['-p', f'{key}:={_parameter_text(value)}']
     return command
@@ -696,12 +725,21 @@ def expected_endpoints(started: Collection[str], mode: RunMode) -> dict[str, End
     List the publishers and subscriptions the started nodes create, per topic (the registry's).
 
     :param started: the registry nodes running.
-    :param mode: lockstep adds every sim-time node's /clock subscription.
+    :param mode: lockstep adds the plant's /clock and every sim-time node's subscription.
     :return: topic -> its expected endpoints, only topics with any of them.
     """
+    lockstep = mode is RunMode.LOCKSTEP
     clock_readers = ([name for name in started if node_spec(name).takes(RunParameter.SIM_TIME)]
-                     if mode is RunMode.LOCKSTEP else [])
-    return registry_endpoints(started, clock_readers=clock_readers)
+                     if lockstep else [])
+    recorded = None
+    if RECORDER in started and not lockstep:
+        # A realtime recorder subscribes to measured state once its publisher is there (with
+        # the reliability it offers): not before the plant has started.
+        recorded = [topic for topic in node_spec(RECORDER).inputs
+                    if topic_spec(topic).qos_class is not QosClass.STATE
+                    or topic_spec(topic).publisher in started]
+    return registry_endpoints(started, recorded=recorded, clock_readers=clock_readers,
+                              sim_clock=lockstep)
 
 
 class OutputWatch:
@@ -735,7 +773,8 @@ class OutputWatch:
             else ReliabilityPolicy.BEST_EFFORT,
         )
         self.subscription = node.create_subscription(
-            message_class(TOPICS[topic].type_name), topic, lambda msg: None, qos, raw=True
+            message_class(TOPICS[topic].type_name), node_topic(topic), lambda msg: None, qos,
+            raw=True,
         )
         self.judged_from_ns = time.time_ns()  # quiet time counts from here at the earliest
         self.source_ns: int | None = None     # system time the newest sample was published
@@ -818,11 +857,13 @@ class GraphProbe:
     """A node of the launcher (own rclpy context) that watches the graph of the node processes."""
 
     def __init__(self, mode: RunMode, *,
-                 input_timeout_s: float = DEFAULT_INPUT_TIMEOUT_S) -> None:
+                 input_timeout_s: float = DEFAULT_INPUT_TIMEOUT_S,
+                 namespace: str = ROOT_NAMESPACE) -> None:
         """
         Create the probe's context and nodes.
 
         :param mode: lockstep also follows /clock, to see progress and kick a stuck tick 0.
+        :param namespace: the graph's namespace (the probe's nodes join it).
         :param input_timeout_s: velocity_controller's input timeout (s): a plant state older
             than this on arrival gets no command.
         """
@@ -836,7 +877,8 @@ class GraphProbe:
 
         self.context = Context()
         # The launcher handles SIGINT/SIGTERM itself, to stop the children in order.
-        rclpy.init(args=['--ros-args', '--log-level', 'warn'], context=self.context,
+        rclpy.init(args=['--ros-args', *namespace_arguments(namespace, mode),
+                         '--log-level', 'warn'], context=self.context,
                    signal_handler_options=SignalHandlerOptions.NO)
         self.node = Node(PROBE_NODE_NAME, context=self.context)
         self.executor: SingleThreadedExecutor | None = SingleThreadedExecutor(context=self.context)
@@ -924,7 +966,7 @@ class GraphProbe:
         if self._kick_publisher is None:
             # Created only when needed: its mere existence counts as a /joint_command publisher.
             self._kick_publisher = self.node.create_publisher(
-                Float64MultiArray, JOINT_COMMAND, topic_qos(JOINT_COMMAND)
+                Float64MultiArray, node_topic(JOINT_COMMAND), topic_qos(JOINT_COMMAND)
             )
         if self._kick_publisher.get_subscription_count() == 0:
             return False
@@ -977,6 +1019,9 @@ class Launcher:
         self.probe: GraphProbe | None = None
         self.stop_signal: str | None = None
         self.connected = threading.Event()   # set once the whole graph is connected
+        # When each start-up step came (monotonic s): the report of a slow start-up.
+        self.startup: dict[str, float] = {}
+        self._seen_nodes: set[str] = set()
         self._stop_requested = False
         self._kicks = 0
         self._run_start: float | None = None          # monotonic s: the plant's first state
@@ -1039,10 +1084,15 @@ class Launcher:
                 commands = {name: node_command(name, options) for name in START_ORDER}
                 controller = node_parameters(VELOCITY_CONTROLLER, options)
                 self.probe = GraphProbe(options.mode, input_timeout_s=float(
-                    controller.get('input_timeout', DEFAULT_INPUT_TIMEOUT_S)))
+                    controller.get('input_timeout', DEFAULT_INPUT_TIMEOUT_S)),
+                    namespace=options.namespace)
                 launch_start = time.monotonic()
                 for name in START_ORDER[:-1]:
                     self._start(name, commands[name])
+                # The plant last, once the others' endpoints are there: its autostart checks
+                # only its own publishers' matches, and started with the others (measured) it
+                # began while another node's writers had not yet matched their readers under
+                # load (a run whose bag lacked every /reference the planner sent).
                 self._wait_connected(START_ORDER[:-1])
                 self._start(ENDOSCOPE_PLANT, commands[ENDOSCOPE_PLANT])
                 # A short lockstep run can end before the probe has even seen the plant.
@@ -1056,6 +1106,8 @@ class Launcher:
                 self._say(f'graph connected in {connect_seconds:.2f} s: {options.mode.value} '
                           f'at {options.rate_hz:g} Hz' + (' (the plant already finished)'
                                                           if finished else ''))
+                if connect_seconds > SLOW_STARTUP_S:
+                    self._say(self.startup_report(connect_seconds))
                 if not finished:
                     self._begin_run(run_start)
                 if not finished and options.mode is RunMode.LOCKSTEP:
@@ -1115,7 +1167,38 @@ class Launcher:
         process = NodeProcess(name, command, self.options.logs / f'{name}.log')
         self.processes[name] = process
         process.start()
+        self.startup.setdefault('processes started', time.monotonic())
         self._say(f'started {name} (pid {process.pid})')
+
+    def _note_nodes_seen(self) -> None:
+        """Note when each node first shows in the ROS graph (for the start-up report)."""
+        if len(self._seen_nodes) == len(self.processes):
+            return
+        namespace = self.options.namespace
+        now = time.monotonic()
+        for node_name, node_namespace in self._live_probe.node.get_node_names_and_namespaces():
+            if (node_name in self.processes and node_namespace == namespace
+                    and node_name not in self._seen_nodes):
+                self._seen_nodes.add(node_name)
+                self.startup[f'{node_name} in the graph'] = now
+
+    def startup_report(self, connect_seconds: float) -> str:
+        """
+        Say where the start-up time went: from the first process start, when each step came.
+
+        :param connect_seconds: process start to the plant's first state (s).
+        :return: one line.
+        """
+        began = self.startup.get('processes started')
+        if began is None:
+            return 'start-up: no process started'
+        steps = sorted((when - began, what) for what, when in self.startup.items()
+                       if what != 'processes started')
+        listed = ', '.join(f'{what} {seconds:.2f} s' for seconds, what in steps)
+        return (f'start-up {connect_seconds:.2f} s (from the first process start): {listed}, '
+                f"plant's first state {connect_seconds:.2f} s; a node shows in the graph once "
+                'its process has imported and built it, then discovery matches the endpoints '
+                "and the plant's autostart settles")
 
     def _check(self, *, plant_may_finish: bool = False) -> bool:
         """
@@ -1151,8 +1234,10 @@ class Launcher:
         while True:
             if self._check(plant_may_finish=plant_may_finish):
                 return True
+            self._note_nodes_seen()
             missing = self._live_probe.missing(expected)
             if not missing:
+                self.startup.setdefault('graph connected', time.monotonic())
                 return False
             if time.monotonic() > deadline:
                 raise LaunchError(
@@ -1172,6 +1257,7 @@ class Launcher:
         while not self._live_probe.plant_started:
             if self._check(plant_may_finish=True):
                 return True
+            self._note_nodes_seen()
             if time.monotonic() > deadline:
                 tail = ' | '.join(self.processes[ENDOSCOPE_PLANT].tail(3))
                 raise LaunchError(
@@ -1467,7 +1553,7 @@ class Launcher:
 
     def _stop_all(self) -> None:
         """
-        Stop every node in reverse start order (the plant first), the recorder last.
+        Stop the plant first, then the other control nodes together, the recorder last.
 
         Once the plant has exited, the probe holds its last state; the recorder is drained until
         its bag holds that state too (or stops growing), then stopped: it closes the bag.
@@ -1479,13 +1565,23 @@ class Launcher:
         if recorder is not None and recorder.stopped:
             # Stopped by a fault: it must receive what the others still send while they stop.
             recorder.send(signal.SIGCONT)
-        for name in reversed(START_ORDER):
-            process = self.processes.get(name)
-            if process is None or name == RECORDER:
-                continue
-            process.stop(options.interrupt_timeout_s, options.terminate_timeout_s)
-            if name == ENDOSCOPE_PLANT:
-                self._settle_plant_witness()
+        plant = self.processes.get(ENDOSCOPE_PLANT)
+        if plant is not None:
+            plant.stop(options.interrupt_timeout_s, options.terminate_timeout_s)
+            self._settle_plant_witness()
+        # The plant stopped, nothing moves: the control nodes stop together. Each waits for its
+        # readers to acknowledge its last messages, which can take a middleware heartbeat
+        # period (~3 s): one after the other, those waits added up to ~8 s per launch.
+        stoppers = [
+            threading.Thread(target=process.stop, daemon=True,
+                             args=(options.interrupt_timeout_s, options.terminate_timeout_s))
+            for name, process in self.processes.items()
+            if name not in (RECORDER, ENDOSCOPE_PLANT)
+        ]
+        for stopper in stoppers:
+            stopper.start()
+        for stopper in stoppers:
+            stopper.join()
         if recorder is not None and recorder.running:
             self._drain(recorder)
             recorder.stop(RECORDER_STOP_TIMEOUT_S, options.terminate_timeout_s)
@@ -1603,12 +1699,12 @@ def _recorder_flush_period(options: LaunchOptions) -> float:
     """Read the recorder's flush_period from the parameter file (its default if absent)."""
     import yaml
 
-    from esd_ros.core.resources import parameters_file
+    from esd_ros.core.resources import parameter_blocks, parameters_file
 
     path = options.params_file if options.params_file is not None else parameters_file()
     try:
-        parameters = yaml.safe_load(Path(path).read_text(encoding='utf-8')) or {}
-        value = parameters[RECORDER]['ros__parameters']['flush_period']
+        parameters = parameter_blocks(yaml.safe_load(Path(path).read_text(encoding='utf-8')) or {})
+        value = parameters[RECORDER]['flush_period']
         return float(value)
     except (OSError, KeyError, TypeError, ValueError, yaml.YAMLError):
         return DEFAULT_FLUSH_PERIOD_S

@@ -16,7 +16,12 @@ from rclpy.node import Node
 from rclpy.publisher import Publisher
 from rclpy.serialization import serialize_message
 
-from esd_ros.contract.topics import DIAGNOSTICS
+from esd_ros.contract.topics import (
+    DIAGNOSTICS,
+    DIAGNOSTICS_FINAL_KEY,
+    DIAGNOSTICS_SENT_PREFIX,
+    node_topic,
+)
 from esd_ros.contract.units import NS_PER_S
 from esd_ros.ros.messages import set_stamp
 from esd_ros.ros.qos import publisher_qos
@@ -41,7 +46,7 @@ class CountedPublisher:
         """
         # The message packages ship no types: a message is Any to mypy.
         self._publisher: Publisher[Any] = node.create_publisher(
-            message_type, topic, publisher_qos(topic, depth=depth))
+            message_type, node_topic(topic), publisher_qos(topic, depth=depth))
         self.topic = topic
         self.count = 0
         self._tap: PublishTap | None = None
@@ -109,6 +114,7 @@ class DiagnosticsReporter:
         self._next_ns: int | None = None
         self._hardware_id = hardware_id
         self._name = f'esd_ros/{node.get_name()}'
+        self._last: tuple[bytes, str, dict[str, Any]] | None = None
 
     def set_period(self, period_s: float) -> None:
         """
@@ -143,6 +149,28 @@ class DiagnosticsReporter:
         :param values: key/value details.
         """
         self._next_ns = now_ns + self._period_ns
+        self._last = (level, message, values)
+        self._send(now_ns, level, message, {**values, **self._sent_counts()})
+
+    def publish_final(self, now_ns: int) -> None:
+        """
+        Publish the last report again, as the node's final one, after its last message.
+
+        Its ``sent:<topic>`` counts are then every message the node published, so a verifier
+        can tell how many of them a bag lacks (``final: true`` says nothing follows).
+
+        :param now_ns: report time (ns).
+        """
+        level, message, values = self._last or (DiagnosticStatus.OK, 'stopping', {})
+        self._send(now_ns, level, message, {**values, **self._sent_counts(),
+                                                   DIAGNOSTICS_FINAL_KEY: True})
+
+    def _sent_counts(self) -> dict[str, int]:
+        publishers = getattr(self._node, 'publishers_by_topic', {})
+        return {f'{DIAGNOSTICS_SENT_PREFIX}{topic}': publisher.count
+                for topic, publisher in publishers.items() if topic != DIAGNOSTICS}
+
+    def _send(self, now_ns: int, level: bytes, message: str, values: dict[str, Any]) -> None:
         array = DiagnosticArray()
         set_stamp(array.header.stamp, now_ns)
         status = DiagnosticStatus(

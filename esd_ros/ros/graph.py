@@ -52,6 +52,7 @@ from esd_ros.contract.topics import (
     RECORDER,
     SAFETY_FILTER,
     VELOCITY_CONTROLLER,
+    node_topic,
 )
 from esd_ros.contract.units import NS_PER_S
 from esd_ros.ros.diagnostics import CountedPublisher, PublishTap
@@ -441,14 +442,15 @@ class InProcessGraph:
         :return: one line per missing publisher or subscription; empty: connected.
         """
         expected = expected_endpoints(self.nodes_by_name, recorded=self.recorder.subscribed_topics,
-                                      clock_readers=self._clock_readers)
+                                      clock_readers=self._clock_readers,
+                                      sim_clock=self.options.mode is RunMode.LOCKSTEP)
         seen = graph_endpoints(self.plant, expected)
         return [str(link) for link in missing_links(expected, seen)]
 
     def _foreign_topics(self) -> list[str]:
         """:return: the topics recorded at the publishers that also have other publishers."""
         return [topic for topic, senders in self._tapped.items()
-                if self.plant.count_publishers(topic) > len(senders)]
+                if self.plant.count_publishers(node_topic(topic)) > len(senders)]
 
     def _subscribe_foreign_topics(self) -> bool:
         """
@@ -528,6 +530,7 @@ class InProcessGraph:
                 self._run_realtime(on_spin)
             wall_end = time.monotonic()
             self._stop_timers()
+            self._final_reports()
             self._drain()
         except KeyboardInterrupt:
             interrupted = True
@@ -537,6 +540,7 @@ class InProcessGraph:
             self.plant.finished = True
             self._stop_timers()
             try:
+                self._final_reports()
                 self._drain()
             except (GraphError, KeyboardInterrupt):
                 drained = False
@@ -640,6 +644,13 @@ class InProcessGraph:
         # Only a flag: raising inside a callback would go through the executor (and the
         # EventsExecutor is known to crash when a callback raises).
         self.request_stop()
+
+    def _final_reports(self) -> None:
+        """Each node's final /diagnostics: its sent counts, after its last message."""
+        for node in self.nodes:
+            final_report = getattr(node, 'final_report', None)
+            if final_report is not None:
+                final_report()
 
     def published_counts(self) -> dict[str, int]:
         """:return: messages the graph's nodes have published, per topic."""

@@ -15,7 +15,7 @@ from typing import Any
 
 from rclpy.node import Node
 
-from esd_ros.contract.topics import TOPICS
+from esd_ros.contract.topics import TOPICS, node_topic
 from esd_ros.contract.units import NS_PER_S
 from esd_ros.core.watchdog import PublisherGate, PublisherIdentity, future_stamp_reason
 from esd_ros.ros.messages import InvalidMessageError, Rejection
@@ -113,7 +113,8 @@ class GuardedInput:
         :param qos: the subscription's QoS.
         """
         self.topic = topic
-        self.subscription = node.create_subscription(message_type, topic, callback, qos)
+        self.subscription = node.create_subscription(message_type, node_topic(topic), callback,
+                                                     qos)
         resolved = self.subscription.topic_name
 
         def identities() -> list[PublisherIdentity]:

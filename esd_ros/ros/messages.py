@@ -4,6 +4,28 @@ Packing, unpacking and checking of the contract's messages (no math, no rclpy no
 Node files call these so that every node fills a message the same way, and reuse one message
 object per publisher: rclpy serializes on publish, so mutating it afterwards is safe and saves an
 allocation on the 1 kHz path.
+
+Labelled arrays (/barrier: one h per constraint; /joint_command: one effort per joint). A
+std_msgs/MultiArrayLayout describes the dimensions of an array, not its entries, so there is no
+field for one name per entry; :func:`labelled_array` writes the n values as an n x 1 x ... x 1
+array, one dimension per entry after the first:
+
+    dim[0]     = {label: DIMENSION_LABEL ('entries'), size: n, stride: n}
+    dim[1 + i] = {label: <name of entry i>, size: 1, stride: 1}
+
+Why this layout. Foxglove and PlotJuggler plot a MultiArray's values by index (``data[0]``,
+``data.0``) whatever its layout; what they show of the names is the message itself, in their
+message inspector (Foxglove's Raw Message panel, PlotJuggler's topic tree). There each name is
+now a string of its own, ``layout.dim[1 + i].label`` next to ``data[i]``, instead of one
+comma-joined string to split by eye, and a name may hold a comma. The layout stays a valid
+MultiArrayLayout for any reader that follows the definition: ``dim[0].stride`` (n) is the
+number of values, each stride is the product of the sizes from its dimension on, and a reader
+that reshapes by the sizes (a numpy conversion) gets n values, the trailing dimensions of size 1
+changing nothing. One dimension per entry alone (n dims of size 1) would read as a single value,
+and a label per index has nowhere else to go in a Float64MultiArray. The values are unchanged.
+
+:func:`array_labels` reads both this layout and the previous one (a single dimension whose label
+joins the names with LABEL_SEPARATOR), so older bags still name their entries.
 """
 
 from __future__ import annotations
@@ -21,7 +43,10 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from esd_ros.contract.errors import EsdError
 from esd_ros.contract.units import NS_PER_S
 
+# The previous layout's separator: one dimension, its label the names joined (older bags).
 LABEL_SEPARATOR = ','
+# The label of the first dimension of a labelled array (the one that holds the n values).
+DIMENSION_LABEL = 'entries'
 
 
 def stamp_to_ns(stamp: TimeMsg) -> int:
@@ -126,29 +151,44 @@ def fill_point(msg: PointStamped, time_ns: int, point: FloatVector) -> None:
 
 def labelled_array(labels: Sequence[str]) -> Float64MultiArray:
     """
-    Make a 1-D Float64MultiArray whose single dimension names its entries.
+    Make a Float64MultiArray of one value per label, each named by a dimension of its own.
 
-    :param labels: one label per entry; joined with commas in ``layout.dim[0].label``.
+    :param labels: one label per entry: ``layout.dim[1 + i].label`` names ``data[i]`` (the
+        layout is in the module docstring).
     :return: the message, data zero-filled.
     """
-    for label in labels:
-        if LABEL_SEPARATOR in label:
-            raise ValueError(f'label {label!r} must not contain {LABEL_SEPARATOR!r}')
+    count = len(labels)
     msg = Float64MultiArray()
     msg.layout.dim = [
-        MultiArrayDimension(
-            label=LABEL_SEPARATOR.join(labels), size=len(labels), stride=len(labels)
-        )
+        MultiArrayDimension(label=DIMENSION_LABEL, size=count, stride=count),
+        *(MultiArrayDimension(label=str(label), size=1, stride=1) for label in labels),
     ]
-    msg.data = [0.0] * len(labels)
+    msg.data = [0.0] * count
     return msg
+
+
+def layout_labels(dims: Sequence[MultiArrayDimension]) -> list[str]:
+    """
+    Read the entry labels of a MultiArrayLayout, in either layout :func:`labelled_array` wrote.
+
+    :param dims: ``layout.dim`` of the message (rclpy or rosbags: label and size are read).
+    :return: one label per entry: ``dim[1:]``'s labels when the first dimension holds n values
+        and n dimensions of size 1 follow; the first label split at LABEL_SEPARATOR when it is
+        the only dimension (the previous layout); else [] (not a labelled array).
+    """
+    if not dims:
+        return []
+    head, tail = dims[0], dims[1:]
+    if len(tail) == head.size and all(dim.size == 1 for dim in tail):
+        return [dim.label for dim in tail]
+    if not tail and head.label:
+        return head.label.split(LABEL_SEPARATOR)
+    return []
 
 
 def array_labels(msg: Float64MultiArray) -> list[str]:
     """:return: the entry labels of an array made by :func:`labelled_array` (or [])."""
-    if not msg.layout.dim or not msg.layout.dim[0].label:
-        return []
-    return msg.layout.dim[0].label.split(LABEL_SEPARATOR)
+    return layout_labels(msg.layout.dim)
 
 
 def all_finite(values: FloatVector) -> bool:

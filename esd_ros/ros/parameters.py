@@ -64,6 +64,57 @@ FIXED_AFTER_START = {
 # A validator returns None for an acceptable value, else the reason it is rejected.
 Validator = Callable[[Any], 'str | None']
 
+# The node attribute holding the names of its floating-point parameters (see _accept_integers).
+_FLOAT_PARAMETERS_ATTRIBUTE = '_esd_float_parameters'
+
+
+def _as_double(parameter: Parameter) -> Parameter:
+    """
+    Turn a whole-number value of a floating-point parameter into a double.
+
+    :param parameter: a value given for a floating-point parameter.
+    :return: the same value as DOUBLE (DOUBLE_ARRAY); other types unchanged, so the type
+        check still refuses a string or a bool.
+    """
+    if parameter.type_ is Parameter.Type.INTEGER:
+        return Parameter(parameter.name, Parameter.Type.DOUBLE, float(parameter.value))
+    if parameter.type_ is Parameter.Type.INTEGER_ARRAY:
+        return Parameter(parameter.name, Parameter.Type.DOUBLE_ARRAY,
+                         [float(item) for item in parameter.value])
+    return parameter
+
+
+def _accept_integers(node: Node, name: str) -> None:
+    """
+    Let a floating-point parameter take a whole number (``-p alpha:=2``, ``rate_hz: 250``).
+
+    Command lines, YAML files, launch arguments and ``ros2 param set`` all type ``2`` as an
+    INTEGER, which rclpy refuses for a DOUBLE parameter. A pre-set callback converts it before
+    rclpy's type and range checks (runtime sets); at declaration rclpy calls no pre-set
+    callback, so the override itself is converted first. The descriptor stays DOUBLE with its
+    range, so ``ros2 param describe`` shows the real type and the range still applies.
+
+    :param node: the node declaring the parameter.
+    :param name: the floating-point parameter.
+    """
+    names: set[str] | None = getattr(node, _FLOAT_PARAMETERS_ATTRIBUTE, None)
+    if names is None:
+        names = set()
+        setattr(node, _FLOAT_PARAMETERS_ATTRIBUTE, names)
+        float_names = names
+
+        def convert(parameters: list[Parameter]) -> list[Parameter]:
+            return [_as_double(parameter) if parameter.name in float_names else parameter
+                    for parameter in parameters]
+
+        node.add_pre_set_parameters_callback(convert)
+    names.add(name)
+    # rclpy keeps the node's overrides (command line, params files, parameter_overrides) here
+    # and reads them in declare_parameter; there is no public setter.
+    overrides: dict[str, Parameter] = getattr(node, '_parameter_overrides', {})
+    if name in overrides:
+        overrides[name] = _as_double(overrides[name])
+
 
 def declare(
     node: Node,
@@ -101,6 +152,8 @@ def declare(
         descriptor.type = _ARRAY_TYPES[array_of]
     else:
         descriptor.type = _PARAMETER_TYPES[type(default)]
+    if array_of is float or (array_of is None and isinstance(default, float)):
+        _accept_integers(node, name)
     if low is not None and high is not None:
         if isinstance(default, float) or array_of is float:
             descriptor.floating_point_range = [

@@ -21,6 +21,7 @@ from esd_ros.contract.topics import (
     QosSpec,
     publisher_qos_spec,
     qos_spec,
+    subscription_qos_spec,
     topic_spec,
 )
 
@@ -73,6 +74,18 @@ def topic_qos(name: str, *, depth: int | None = None) -> QoSProfile:
     :return: its QoS profile.
     """
     return qos_profile(topic_spec(name).qos_class, depth=depth)
+
+
+def subscription_qos(name: str, *, realtime: bool, depth: int | None = None) -> QoSProfile:
+    """
+    Return the QoS a contract node subscribes to a topic with.
+
+    :param name: a topic of the contract.
+    :param realtime: whether the node runs in realtime (measured state is then best-effort).
+    :param depth: keep-last depth override.
+    :return: its QoS profile for the reader side.
+    """
+    return profile(subscription_qos_spec(name, realtime=realtime, depth=depth))
 
 
 def message_class(type_name: str) -> type:

@@ -39,10 +39,11 @@ from rclpy.clock import Clock, ClockType
 from rclpy.context import Context
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.subscription import Subscription
 from rclpy.timer import Timer
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray
+from std_msgs.msg import Float64MultiArray, UInt64
 
 from esd_ros.contract.modes import RunMode
 from esd_ros.contract.registry import (
@@ -61,10 +62,13 @@ from esd_ros.contract.topics import (
     JOINT_STATES,
     PUBLISHER_HISTORY_DEPTH,
     RECORDER,
+    RECORDER_CREDIT,
     TOPICS,
     Cadence,
+    node_topic,
 )
 from esd_ros.contract.units import NS_PER_S
+from esd_ros.core.backpressure import TickGate
 from esd_ros.core.bounds import MAX_DURATION_S
 from esd_ros.core.brake import JointBrake
 from esd_ros.core.defaults import DEFAULT_SCENARIO
@@ -93,7 +97,7 @@ from esd_ros.ros.parameters import (
     declare_loop_settings,
     in_range,
 )
-from esd_ros.ros.qos import topic_qos
+from esd_ros.ros.qos import subscription_qos, topic_qos
 from esd_ros.ros.timing import PLANT_PHASE, FixedRateTimer
 from esd_ros.ros.tracing import open_command_trace
 
@@ -187,7 +191,10 @@ class EndoscopePlantNode(Node):
         # A catch-up burst publishes up to MAX_CATCHUP_S of states at once: the writers keep
         # them all until a recorder in another process has them (reliable, keep-last).
         burst = max(PUBLISHER_HISTORY_DEPTH, self._max_catchup + 1)
-        self._clock_pub = CountedPublisher(self, ClockMsg, CLOCK)
+        # /clock only in lockstep: a realtime graph runs on wall time, and an advertised /clock
+        # with no messages would make tools (ros2 bag, Foxglove) wait for sim time.
+        self._clock_pub = (CountedPublisher(self, ClockMsg, CLOCK)
+                           if self.mode is RunMode.LOCKSTEP else None)
         self._joint_pub = CountedPublisher(self, JointState, JOINT_STATES, depth=burst)
         self._twist_pub = CountedPublisher(self, TwistStamped, EE_TWIST, depth=burst)
         self._pose_pub = CountedPublisher(self, PoseStamped, EE_POSE, depth=burst)
@@ -196,18 +203,28 @@ class EndoscopePlantNode(Node):
         self.publishers_by_topic = {
             pub.topic: pub for pub in (self._clock_pub, self._joint_pub, self._twist_pub,
                                        self._pose_pub, self._diagnostics.publisher)
+            if pub is not None
         }
         self._command_input = GuardedInput(
             self, Float64MultiArray, JOINT_COMMAND, self.on_joint_command,
-            topic_qos(JOINT_COMMAND),
+            subscription_qos(JOINT_COMMAND, realtime=self.settings.realtime),
         )
+        # Lockstep with a recorder in another process: publish a tick only within its grant.
+        self._recorder_gate: TickGate | None = None
+        self._credit_subscription: Subscription | None = None
+        self._deferred_tick = False
+        if self.mode is RunMode.LOCKSTEP and self._wait_for_recorder:
+            # Grants arrive from the moment the recorder matches (latched), before the start.
+            self._recorder_gate = TickGate()
+            self._credit_subscription = self.create_subscription(
+                UInt64, node_topic(RECORDER_CREDIT), self.on_recorder_credit,
+                topic_qos(RECORDER_CREDIT))
         per_tick = [name for name, spec in TOPICS.items() if spec.cadence is Cadence.PER_TICK]
         self._expected_links = expected_endpoints(
             [name for name in NODE_NAMES if name != RECORDER],
             recorded=per_tick if self._wait_for_recorder else (), recorder=ANY_NODE,
+            sim_clock=self.mode is RunMode.LOCKSTEP,
         )
-        if self.mode is not RunMode.LOCKSTEP:
-            del self._expected_links[CLOCK]  # realtime: no sim clock
         self.brake = JointBrake.for_rate(self.settings.rate_hz, self._limits)
 
         self._clock_msg = ClockMsg()
@@ -321,7 +338,10 @@ class EndoscopePlantNode(Node):
             return
         self.started = True
         if self._step_timer is None:  # lockstep
-            self._publish_state(self.plant.time_ns)
+            if (self._credit_subscription is None
+                    or self._credit_subscription.get_publisher_count() == 0):
+                self._recorder_gate = None   # no recorder that grants: run ungated
+            self._publish_within_grant()
         else:
             self._step_timer.start()
 
@@ -359,7 +379,26 @@ class EndoscopePlantNode(Node):
             return
         command = self._command.value
         self.stage(self._brake_effort() if command is None else self._saturated(command))
-        self._publish_state(self.plant.time_ns)
+        self._publish_within_grant()
+
+    def on_recorder_credit(self, msg: UInt64) -> None:
+        """Lockstep: take the recorder's grant; publish a tick that was waiting for it."""
+        if self._recorder_gate is None:
+            return
+        self._recorder_gate.grant(int(msg.data))
+        if (self.started and self._deferred_tick
+                and self._recorder_gate.allows(self.plant.tick)):
+            self._deferred_tick = False
+            self._publish_state(self.plant.time_ns)
+
+    def _publish_within_grant(self) -> None:
+        """Lockstep: publish the current tick's state now, or once the recorder allows it."""
+        gate = self._recorder_gate
+        if gate is None or gate.allows(self.plant.tick):
+            self._publish_state(self.plant.time_ns)
+            return
+        gate.waits += 1
+        self._deferred_tick = True
 
     def _effort_at(self, step_ns: int) -> np.ndarray | tuple[float, float, float] | None:
         """
@@ -440,7 +479,7 @@ class EndoscopePlantNode(Node):
             self._trace.close()
 
     def _publish_state(self, stamp_ns: int) -> None:
-        if self.mode is RunMode.LOCKSTEP:
+        if self._clock_pub is not None:
             set_stamp(self._clock_msg.clock, stamp_ns)
             self._clock_pub.publish(self._clock_msg)
         state = self.plant.state
@@ -472,6 +511,8 @@ class EndoscopePlantNode(Node):
             'foreign_messages': self._command_input.refused,
             'saturated_commands': self._saturated_commands,
             'limit_events': self._robot.limit_events,
+            # Lockstep: ticks that waited for a slower recorder (back-pressure, not a fault).
+            'recorder_waits': self._recorder_gate.waits if self._recorder_gate else 0,
             # Recorded with the bag, so offline verification knows the disturbance bound.
             'disturbance': self.disturbance.to_spec(),
             'disturbance_torque_bound': disturbance_bound(self.disturbance),
@@ -493,6 +534,13 @@ class EndoscopePlantNode(Node):
             })
         values.update(self._rejections.counts)
         self._diagnostics.publish(now_ns, level, message, values)
+
+    def final_report(self) -> None:
+        """Publish the final /diagnostics report (at the stop, after the node's last message)."""
+        # Lockstep reports carry the physics time, realtime ones the node clock.
+        now_ns = (self.plant.time_ns if self.mode is RunMode.LOCKSTEP
+                  else self.get_clock().now().nanoseconds)
+        self._diagnostics.publish_final(now_ns)
 
 
 def main(args: Sequence[str] | None = None) -> int:

@@ -63,7 +63,7 @@ from esd_ros.ros.parameters import (
     declare_loop_settings,
     in_range,
 )
-from esd_ros.ros.qos import topic_qos
+from esd_ros.ros.qos import subscription_qos
 from esd_ros.ros.timing import PLANNER_PHASE, FixedRateTimer, realtime_timer
 from esd_ros.ros.visualization import (
     DEFAULT_TRAIL_POINTS,
@@ -137,8 +137,10 @@ class PlannerNode(Node):
                                        self._reference_pub, self._desired_pub,
                                        self._diagnostics.publisher)
         }
+        realtime = self.settings.realtime
         self._pose_input = GuardedInput(
-            self, PoseStamped, EE_POSE, self.on_ee_pose, topic_qos(EE_POSE)
+            self, PoseStamped, EE_POSE, self.on_ee_pose,
+            subscription_qos(EE_POSE, realtime=realtime),
         )
 
         self._reference_msg = PointStamped()
@@ -277,6 +279,10 @@ class PlannerNode(Node):
             })
         values.update(self._rejections.counts)
         self._diagnostics.publish(now_ns, level, message, values)
+
+    def final_report(self) -> None:
+        """Publish the final /diagnostics report (at the stop, after the node's last message)."""
+        self._diagnostics.publish_final(self.get_clock().now().nanoseconds)
 
 
 def main(args: Sequence[str] | None = None) -> int:

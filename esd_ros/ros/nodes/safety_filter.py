@@ -69,7 +69,7 @@ from esd_ros.ros.messages import (
     stamp_to_ns,
 )
 from esd_ros.ros.parameters import ParameterGuard, declare, declare_loop_settings
-from esd_ros.ros.qos import topic_qos
+from esd_ros.ros.qos import subscription_qos
 from esd_ros.ros.timing import FILTER_PHASE, FixedRateTimer, realtime_timer
 
 
@@ -196,11 +196,13 @@ class SafetyFilterNode(Node):
             pub.topic: pub for pub in (self._safe_pub, self._barrier_pub,
                                        self._diagnostics.publisher)
         }
+        realtime = self.settings.realtime
         self._inputs = {
             EE_POSE: GuardedInput(self, PoseStamped, EE_POSE, self.on_ee_pose,
-                                  topic_qos(EE_POSE)),
+                                  subscription_qos(EE_POSE, realtime=realtime)),
             DESIRED_TWIST: GuardedInput(self, TwistStamped, DESIRED_TWIST,
-                                        self.on_desired_twist, topic_qos(DESIRED_TWIST)),
+                                        self.on_desired_twist,
+                                        subscription_qos(DESIRED_TWIST, realtime=realtime)),
         }
 
         self._safe_msg = TwistStamped()
@@ -361,6 +363,10 @@ class SafetyFilterNode(Node):
             })
         values.update(self._rejections.counts)
         self._diagnostics.publish(now_ns, level, self.last_status.name, values)
+
+    def final_report(self) -> None:
+        """Publish the final /diagnostics report (at the stop, after the node's last message)."""
+        self._diagnostics.publish_final(self.get_clock().now().nanoseconds)
 
 
 def main(args: Sequence[str] | None = None) -> int:

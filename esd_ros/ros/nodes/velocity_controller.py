@@ -61,7 +61,7 @@ from esd_ros.ros.messages import (
     stamp_to_ns,
 )
 from esd_ros.ros.parameters import ParameterGuard, declare, declare_loop_settings
-from esd_ros.ros.qos import topic_qos
+from esd_ros.ros.qos import subscription_qos
 from esd_ros.ros.timing import CONTROLLER_PHASE, FixedRateTimer, realtime_timer
 from esd_ros.ros.tracing import open_command_trace
 
@@ -108,11 +108,14 @@ class VelocityControllerNode(Node):
         self.publishers_by_topic = {
             pub.topic: pub for pub in (self._command_pub, self._diagnostics.publisher)
         }
+        realtime = self.settings.realtime
         self._state_input = GuardedInput(
-            self, JointState, JOINT_STATES, self.on_joint_states, topic_qos(JOINT_STATES)
+            self, JointState, JOINT_STATES, self.on_joint_states,
+            subscription_qos(JOINT_STATES, realtime=realtime),
         )
         self._safe_input = GuardedInput(
-            self, TwistStamped, SAFE_TWIST, self.on_safe_twist, topic_qos(SAFE_TWIST)
+            self, TwistStamped, SAFE_TWIST, self.on_safe_twist,
+            subscription_qos(SAFE_TWIST, realtime=realtime),
         )
         self._command_msg = labelled_array(JOINT_NAMES)
         self._state = LatestInput(JOINT_STATES)
@@ -306,6 +309,10 @@ class VelocityControllerNode(Node):
             })
         values.update(self._rejections.counts)
         self._diagnostics.publish(now_ns, level, message, values)
+
+    def final_report(self) -> None:
+        """Publish the final /diagnostics report (at the stop, after the node's last message)."""
+        self._diagnostics.publish_final(self.get_clock().now().nanoseconds)
 
 
 def main(args: Sequence[str] | None = None) -> int:
