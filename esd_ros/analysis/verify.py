@@ -819,9 +819,7 @@ def _conservatism(
             deviation = np.linalg.norm(positions[active] - reference, axis=1)
             weights = durations[active]
             source = 'scenario'
-        integrated = float(np.sum(deviation * weights))
-        covered = float(weights.sum())
-        mean = integrated / covered if covered > 0 else None
+        integrated, mean = _weighted_deviation(deviation, weights)
     ticks = int(both.sum())
     return ConservatismReport(
         ticks=ticks,
@@ -898,9 +896,7 @@ def _conservatism_latest(
         deviation = np.linalg.norm(positions[tip_index[found]]
                                    - reference[found[has_reference]], axis=1)
         weights = durations[active][found]
-        integrated = float(np.sum(deviation * weights))
-        covered = float(weights.sum())
-        mean = integrated / covered if covered > 0 else None
+        integrated, mean = _weighted_deviation(deviation, weights)
     ticks = int(paired.sum())
     return ConservatismReport(
         ticks=ticks,
@@ -1393,6 +1389,14 @@ def _keep_policy(reader: BagReader) -> Callable[[TopicInfo], Keep]:
             return Keep.DATA
         return Keep.HEAD if reader.has_leading_stamp(info.type_name) else Keep.NOTHING
     return keep
+
+
+def _weighted_deviation(deviation: np.ndarray,
+                        weights: np.ndarray) -> tuple[float, float | None]:
+    """:return: the integral of the deviation over the weights (time) and its mean (None: none)."""
+    integrated = float(np.sum(deviation * weights))
+    covered = float(weights.sum())
+    return integrated, (integrated / covered if covered > 0 else None)
 
 
 def publisher_order(stamps_ns: np.ndarray, publishers: Sequence[str]) -> tuple[int, int]:

@@ -12,6 +12,7 @@ from collections.abc import Callable, Sequence
 import signal
 import sys
 import threading
+import time
 from typing import Any
 
 import rclpy
@@ -71,23 +72,15 @@ def _stop_publishing(node: Node) -> None:
     if final_report is not None:
         # After its last message: the counts it carries are everything the node sent.
         final_report()
-    timeout = Duration(nanoseconds=round(STOP_ACK_TIMEOUT_S * NS_PER_S))
-
-    def wait_acked(publisher: Any) -> None:
+    deadline = time.monotonic() + STOP_ACK_TIMEOUT_S
+    for publisher in list(node.publishers):
+        remaining = deadline - time.monotonic()
+        if remaining <= 0.0:
+            break
         try:
-            publisher.wait_for_all_acked(timeout)
+            publisher.wait_for_all_acked(Duration(nanoseconds=round(remaining * NS_PER_S)))
         except (RCLError, RuntimeError):
-            pass   # the middleware is already going away: nothing more to wait for
-
-    # All at once: an acknowledgement can take up to a heartbeat period (3 s in Fast DDS), and
-    # one after the other the waits added up to seconds per node; together they take the
-    # longest one.
-    waiters = [threading.Thread(target=wait_acked, args=(publisher,), daemon=True)
-               for publisher in list(node.publishers)]
-    for waiter in waiters:
-        waiter.start()
-    for waiter in waiters:
-        waiter.join()
+            break   # the middleware is already going away: nothing more to wait for
 
 
 def run_node(
