@@ -114,5 +114,7 @@ setup(
     tests_require=['pytest'],
     entry_points={
         'console_scripts': ['esd = esd_ros.cli:main'] + _node_console_scripts(),
+        # pytest loads the plugin (ros_domain, esd_graph fixtures) wherever esd_ros is installed
+        'pytest11': ['esd_ros = esd_ros.testing.plugin'],
     },
 )

@@ -5,10 +5,20 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from esd_ros.testing.domains import (  # imports no rclpy
+    DISCOVERY_RANGE_ENV,
+    DOMAIN_ID_ENV,
+    LOCALHOST_ONLY,
+    lease_domain,
+)
+
 # Every test session gets its own DDS domain on loopback only, so concurrent runs on the same
-# machine (other sessions, CI) never hear each other. Set before rclpy is imported anywhere.
-os.environ['ROS_DOMAIN_ID'] = os.environ.get('ESD_TEST_DOMAIN_ID', str(1 + os.getpid() % 100))
-os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+# machine (other sessions, CI, the plugin's per-test domains) never hear each other: a leased
+# id (ESD_TEST_DOMAIN_ID: that one), held until the session ends. Set before rclpy is imported.
+_requested = os.environ.get('ESD_TEST_DOMAIN_ID')
+SESSION_DOMAIN = lease_domain(domain_id=None if _requested is None else int(_requested))
+os.environ[DOMAIN_ID_ENV] = str(SESSION_DOMAIN.domain_id)
+os.environ[DISCOVERY_RANGE_ENV] = LOCALHOST_ONLY
 
 from hypothesis import settings  # noqa: E402
 import pytest  # noqa: E402

@@ -40,7 +40,6 @@ from esd_ros.core.watchdog import (
     PublisherIdentity,
     future_stamp_reason,
 )
-from esd_ros.ros.qos import message_class
 
 OURS = PublisherIdentity('safety_filter', '/')
 STRANGER = PublisherIdentity('intruder', '/')
@@ -295,30 +294,32 @@ def test_gate_with_real_publishers_refuses_a_stranger(context) -> None:
         executor.shutdown()
 
 
-def _forger(topic: str, graph):
+FORGED_TIP = (0.02, 0.02, 0.05)   # m: a forged /ee_pose far from every tumor
+
+
+def _forger(topic: str):
     """Build a message factory for a forged message on a topic at the graph's current tick."""
     from esd_ros.core.robot import JOINT_NAMES
     from esd_ros.ros.messages import fill_pose, fill_twist, set_stamp
 
-    target = np.array(graph.safety_filter.scenario.tumors[0].center)
-
-    def toward_target() -> np.ndarray:
+    def toward_target(graph) -> np.ndarray:
+        target = np.array(graph.safety_filter.scenario.tumors[0].center)
         tip = graph.plant.plant.state.tip_position
         direction = target - tip
         return 5e-3 * direction / np.linalg.norm(direction)   # 5 mm/s into the tumor
 
-    def make():
+    def make(graph):
         stamp_ns = graph.plant.plant.time_ns
         if topic in ('/safe_twist', '/desired_twist'):
             msg = TwistStamped()
-            fill_twist(msg, stamp_ns, toward_target())
+            fill_twist(msg, stamp_ns, toward_target(graph))
             msg.header.frame_id = 'base_link'
         elif topic == '/joint_command':
             msg = Float64MultiArray()
             msg.data = [0.05, 0.005, 0.005]
         elif topic == '/ee_pose':
             msg = PoseStamped()
-            fill_pose(msg, stamp_ns, (0.02, 0.02, 0.05), (0.0, 0.0, 0.0, 1.0))  # far: "safe"
+            fill_pose(msg, stamp_ns, FORGED_TIP, (0.0, 0.0, 0.0, 1.0))  # far: "safe"
             msg.header.frame_id = 'base_link'
         else:
             msg = JointState()
@@ -332,58 +333,29 @@ def _forger(topic: str, graph):
 
 @pytest.mark.parametrize('topic', ['/desired_twist', '/safe_twist', '/joint_command', '/ee_pose',
                                    '/joint_states'])
-def test_a_foreign_publisher_is_held_off_and_h_stays_positive(tmp_path, topic: str) -> None:
+def test_a_foreign_publisher_is_held_off_and_h_stays_positive(esd_graph, topic: str) -> None:
     """Forge well-formed, fresh messages toward the tumor from 0.5 s on: refused, h >= 0."""
-    from esd_ros.contract.topics import TOPICS
-    from esd_ros.core.safe_set import SafeSet
-    from esd_ros.core.scenario import load_scenario, resolve_scenario_path
-    from esd_ros.ros.graph import GraphOptions, InProcessGraph
-    from esd_ros.ros.qos import topic_qos
+    from esd_ros.bags.reader import BagReader, Keep, stamped_vectors
+    from esd_ros.contract.topics import EE_POSE
+    from esd_ros.testing import foreign_publisher
 
-    options = GraphOptions(scenario=str(resolve_scenario_path('scenario4')),
-                           bag=tmp_path / 'bag', duration=2.0)
-    tips: list[np.ndarray] = []
-    with InProcessGraph(options) as graph:
-        graph.safety_filter = next(node for node in graph.nodes
-                                   if node.get_name() == 'safety_filter')
-        intruder = rclpy.create_node('intruder', context=graph.context)
-        forged = intruder.create_publisher(message_class(TOPICS[topic].type_name), topic,
-                                           topic_qos(topic))
-        make = _forger(topic, graph)
-
-        forged_ticks: list[int] = []
-
-        def attack() -> None:
-            tick = graph.plant.tick
-            if forged_ticks and forged_ticks[-1] == tick:
-                return
-            tips.append(graph.plant.plant.state.tip_position.copy())
-            forged_ticks.append(tick)
-            if graph.plant.plant.time_ns >= 500_000_000:
-                forged.publish(make())   # one forged message per tick, stamped with it
-
-        try:
-            graph.run(on_spin=attack)
-            refused = sum(getattr(node, name).refused for node in graph.nodes
-                          for name in ('_safe_input', '_state_input', '_command_input',
-                                       '_pose_input') if hasattr(node, name))
-            refused += sum(guarded.refused for node in graph.nodes
-                           for guarded in getattr(node, '_inputs', {}).values())
-        finally:
-            intruder.destroy_node()
-    assert refused > 0
-    safe_set = SafeSet.from_scenario(load_scenario('scenario4'))
-    barrier = np.array([safe_set.evaluate(tip)[0] for tip in tips])
-    # The depth shell counts from the first instant the tip is inside it (as verify does).
-    depth = list(safe_set.labels).index(next(label for label in safe_set.labels
-                                             if label.startswith('depth')))
-    inside = np.flatnonzero(barrier[:, depth] >= 0.0)
-    keep_out = np.delete(barrier, depth, axis=1)
-    assert keep_out.min() >= -1e-6, keep_out.min()
-    if inside.size:
-        assert barrier[inside[0]:, depth].min() >= -1e-6
+    forger = foreign_publisher(topic, _forger(topic), at_s=0.5)   # one per tick, stamped with it
+    result = esd_graph('scenario4', duration=2.0, faults=[forger])
+    assert forger.published > 1000
+    refused = sum(counters.get('foreign_messages', 0.0)
+                  for counters in result.report['faults'].values())
+    assert refused > 0, result.report['faults']
+    # Every constraint from the moment it is enforced (the depth shell from the tip's first
+    # instant inside it), as verify reads the bag.
+    assert min(result.min_h.values()) >= -1e-6, result
     # The forgery started while the tip was moving: it stopped (the brake), it was not pushed.
-    speeds = np.linalg.norm(np.diff(np.array(tips), axis=0), axis=1) * 1000.0   # m/s per tick
+    contents = BagReader(result.bag).read(
+        lambda info: Keep.DATA if info.name == EE_POSE else Keep.NOTHING)
+    _, poses = stamped_vectors(contents.topics[EE_POSE].data, 'geometry_msgs/msg/PoseStamped',
+                               topic=EE_POSE)
+    # The bag holds what every publisher sent: the plant's states without the forged ones.
+    tips = poses[~np.all(np.isclose(poses[:, :3], FORGED_TIP), axis=1), :3]
+    speeds = np.linalg.norm(np.diff(tips, axis=0), axis=1) * 1000.0   # m/s per tick
     assert speeds[-100:].max() < 1e-5, speeds[-100:].max()
 
 

@@ -47,8 +47,10 @@ from esd_ros.launch.launcher import (
     LaunchOptions,
     NodeDiedError,
     NodeProcess,
+    OutputWatch,
     expected_endpoints,
     find_executable,
+    first_state_stamp_ns,
     measure_timing,
     node_command,
     node_parameters,
@@ -102,6 +104,52 @@ def test_expected_endpoints_follow_the_contract() -> None:
     assert set(everything[JOINT_COMMAND].subscribers) == {ENDOSCOPE_PLANT, RECORDER}
     # Realtime runs on wall time: the plant advertises no /clock, and nobody waits for one.
     assert CLOCK not in expected_endpoints(START_ORDER, RunMode.REALTIME)
+
+
+def test_a_late_watch_dates_the_plant_s_first_state_from_a_later_one(context: object) -> None:
+    """
+    The probe may match the plant's writer seconds after it began: from the sequence number.
+
+    A publisher sends states on a grid with no reader; a liveness watch joins and takes a
+    later one. The first state's stamp follows from it, as the launcher dates a realtime run.
+    """
+    from geometry_msgs.msg import TwistStamped
+    from rclpy.node import Node
+
+    from esd_ros.contract.topics import EE_TWIST, node_topic
+    from esd_ros.ros.messages import set_stamp
+    from esd_ros.ros.qos import publisher_qos
+
+    period_ns, first_ns, unheard = 4_000_000, 1_797_000_000_000_000_000, 7
+    node = Node('late_watch_plant', context=context)
+    watcher = Node('late_watch_probe', context=context)
+    try:
+        publisher = node.create_publisher(TwistStamped, node_topic(EE_TWIST),
+                                          publisher_qos(EE_TWIST))
+        message = TwistStamped()
+        for tick in range(unheard):
+            set_stamp(message.header.stamp, first_ns + tick * period_ns)
+            publisher.publish(message)
+        watch = OutputWatch(watcher, ENDOSCOPE_PLANT, EE_TWIST, reliable=True)
+        deadline = time.monotonic() + EXIT_DEADLINE_S
+        while publisher.get_subscription_count() == 0:
+            assert time.monotonic() < deadline, 'the watch never matched the publisher'
+            time.sleep(0.01)
+        tick = unheard
+        while not watch.poll():
+            assert time.monotonic() < deadline, 'the watch took no state'
+            set_stamp(message.header.stamp, first_ns + tick * period_ns)
+            publisher.publish(message)
+            tick += 1
+            time.sleep(0.01)
+        assert watch.sequence is not None and watch.sequence > unheard
+        assert watch.stamp_ns == first_ns + (watch.sequence - 1) * period_ns
+        assert first_state_stamp_ns(watch.stamp_ns, watch.sequence,
+                                    period_ns=period_ns) == first_ns
+        assert first_state_stamp_ns(None, watch.sequence, period_ns=period_ns) is None
+    finally:
+        watcher.destroy_node()
+        node.destroy_node()
 
 
 def test_commands_run_the_node_executables_with_the_params_file(tmp_path: Path) -> None:

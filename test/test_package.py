@@ -144,6 +144,8 @@ PYTHON_DEPENDENCIES: dict[str, tuple[Any, str]] = {
     'diagnostic_msgs': (ROS_PACKAGE, 'ros-diagnostic-msgs'),
     'rosgraph_msgs': (ROS_PACKAGE, 'ros-rosgraph-msgs'),
 }
+# Third-party modules esd_ros imports in one module only, the pytest plugin (relative path).
+PLUGIN_ONLY_IMPORTS = {'pytest': 'esd_ros/testing/plugin.py'}
 # Imported by test/ only: (rosdep key; its pip distribution, in the 'test' extra or required).
 TEST_DEPENDENCIES: dict[str, tuple[Any, str]] = {
     'pytest': ('python3-pytest', 'pytest'),
@@ -258,6 +260,16 @@ def test_every_third_party_import_has_a_run_depend_and_a_requirement(
         package: Package, setup_arguments: dict[str, Any]) -> None:
     """Give each module esd_ros/ imports an exec_depend and a setup.py requirement."""
     imports = _third_party_imports(REPO_ROOT / 'esd_ros')
+    # The pytest plugin (loaded by pytest only, through its pytest11 entry point) imports
+    # pytest: a test dependency, in that one module.
+    for module, plugin_file in PLUGIN_ONLY_IMPORTS.items():
+        files = imports.pop(module, set())
+        assert {Path(file).as_posix() for file in files} <= {plugin_file}, (
+            f'{module} is imported outside {plugin_file}: {sorted(files)}')
+        key, distribution = TEST_DEPENDENCIES[module]
+        assert _normalised(distribution) in _requirement_names(
+            setup_arguments['extras_require']['test']), f'{distribution} not in the test extra'
+        assert key in {dependency.name for dependency in package.test_depends}, key
     unclassified = {name: sorted(files) for name, files in imports.items()
                     if name not in PYTHON_DEPENDENCIES}
     assert not unclassified, f'classify these imports in PYTHON_DEPENDENCIES: {unclassified}'

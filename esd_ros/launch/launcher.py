@@ -102,6 +102,8 @@ PROBE_NODE_NAME = 'esd_launch_probe'
 POLL_S = 0.05                    # s, how often the launcher looks at the graph and the children
 # A start-up (first process start to the plant's first state) longer than this is broken down.
 SLOW_STARTUP_S = 3.0
+# s: a first plant state the probe saw this much later is said (the run is dated from it anyway)
+LATE_FIRST_STATE_S = 0.1
 RUN_POLL_S = 0.025               # s, how often it looks at the running graph (liveness, faults)
 # The node processes in /proc (state, scheduler times) and the bag's size: every this many polls.
 PROCESS_CHECK_POLLS = 2
@@ -841,6 +843,22 @@ _CDR_STAMPS = {True: struct.Struct('<iI'), False: struct.Struct('>iI')}
 CDR_ENCAPSULATION_BYTES = 4
 
 
+def first_state_stamp_ns(stamp_ns: int | None, sequence: int | None, *,
+                         period_ns: int) -> int | None:
+    """
+    Date a realtime plant's first state from a later one.
+
+    :param stamp_ns: the later state's header stamp (the plant's grid: first + tick periods).
+    :param sequence: its writer's sequence number (the first state is 1).
+    :param period_ns: the plant's period.
+    :return: the first state's stamp (ns), or None when the later state does not say. After
+        periods the plant dropped (stalls) this is later than the true first stamp.
+    """
+    if stamp_ns is None or sequence is None or sequence < 1:
+        return None
+    return stamp_ns - (sequence - 1) * period_ns
+
+
 def cdr_stamp_ns(data: bytes) -> int:
     """
     Read the header stamp of a serialized stamped message (its first field).
@@ -1101,6 +1119,8 @@ class Launcher:
                 # probe's by seconds: the run starts with its first state.
                 finished = finished or self._wait_plant_started()
                 run_start = time.monotonic()
+                if not finished and options.mode is RunMode.REALTIME:
+                    run_start = self._realtime_plant_start(run_start)
                 connect_seconds = run_start - launch_start
                 self.connected.set()
                 self._say(f'graph connected in {connect_seconds:.2f} s: {options.mode.value} '
@@ -1267,15 +1287,44 @@ class Launcher:
             self._live_probe.spin()
         return False
 
+    def _realtime_plant_start(self, seen_at: float) -> float:
+        """
+        Date the realtime plant's first state, which the probe may have seen long after it.
+
+        The probe's reader matches the plant only once its participant discovers the plant's,
+        which under load came 1.17 s after the plant began (seen in CI): faults and the run's
+        end count from the first state, as the bag and the planner do. A realtime state is
+        stamped on the plant's grid (first stamp + tick periods) and its writer's sequence
+        number counts from 1, so the first state's stamp follows from any one of them.
+
+        :param seen_at: monotonic time the probe took its first plant state.
+        :return: monotonic time of the plant's first state (``seen_at`` if not known).
+        """
+        watch = self._live_probe.plant_output
+        first_stamp_ns = first_state_stamp_ns(watch.stamp_ns, watch.sequence,
+                                              period_ns=self._period_ns)
+        if first_stamp_ns is None:
+            return seen_at
+        sequence = watch.sequence
+        now = time.monotonic()
+        running_s = max(0.0, (time.time_ns() - first_stamp_ns) / NS_PER_S)
+        if running_s > LATE_FIRST_STATE_S:
+            self._say(f'the launcher first saw the plant at its state {sequence}, '
+                      f'{running_s:.3f} s after its first: faults and the end count from the '
+                      'first state')
+        return min(seen_at, now - running_s)
+
     # --- The running graph: faults and liveness ------------------------------------------------
 
     def _begin_run(self, run_start: float) -> None:
         """Start watching the control nodes' outputs and the bag; schedule the faults."""
         self._run_start = run_start
         self._live_probe.watch_outputs()
-        self._bag_size, self._bag_grew_at = self._bag_bytes(), run_start
+        # Now, not the run's start: a realtime plant's first state may be older (its dating).
+        now = time.monotonic()
+        self._bag_size, self._bag_grew_at = self._bag_bytes(), now
         self._last_poll = None
-        self._sample_cpu(run_start)   # what each node did is known from the start
+        self._sample_cpu(now)   # what each node did is known from the start
         events = []
         for index, spec in enumerate(self.options.faults):
             if spec.action is FaultAction.KILL:

@@ -14,7 +14,7 @@ every message the nodes published, the plant's last state included, and closed.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from importlib import import_module
 from pathlib import Path
@@ -28,6 +28,7 @@ import rclpy
 from rclpy.clock import ROSClock
 from rclpy.context import Context
 from rclpy.executors import Executor
+from rclpy.logging import LoggingSeverity
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerOptions
@@ -38,6 +39,7 @@ from esd_ros.contract.modes import RunMode
 from esd_ros.contract.registry import (
     LOOP_CHAIN,
     NODES,
+    Endpoints,
     NodeSpec,
     RunParameter,
     expected_endpoints,
@@ -67,6 +69,8 @@ from esd_ros.ros.parameters import LoopSettings
 from esd_ros.ros.timing import FixedRateTimer
 
 SPIN_TIMEOUT_S = 0.05
+# s the recorder must receive nothing new before a replacement's topics count as drained
+REPLACEMENT_QUIET_S = 0.2
 DEFAULT_CONNECT_TIMEOUT_S = 15.0
 DEFAULT_STALL_TIMEOUT_S = 10.0
 # How often the run looks for publishers outside the process on topics recorded at the
@@ -77,6 +81,17 @@ FOREIGN_CHECK_PERIOD_S = 0.5
 
 class GraphError(EsdError, RuntimeError):
     """The in-process graph could not connect, or stopped making progress."""
+
+
+class NodeFactory(Protocol):
+    """A registry node's class: it names itself, and takes its context and parameters."""
+
+    def __call__(self, *, context: Context | None = None,
+                 parameter_overrides: list[Parameter] | None = None) -> Node: ...
+
+
+# The stages a test may swap for its own node; the graph drives the plant and the recorder.
+REPLACEABLE_NODES = (PLANNER, SAFETY_FILTER, VELOCITY_CONTROLLER)
 
 
 @dataclass(frozen=True)
@@ -97,6 +112,10 @@ class GraphOptions:
     # bag for ~25 % less work per tick. A topic that also has a publisher outside the process
     # at the start stays on its subscription; off: every topic does.
     record_at_publishers: bool = True
+    # Registry name -> a callable building the node to run instead of ours (a user's own
+    # planner, filter or controller): called as our node class is, with ``context`` and
+    # ``parameter_overrides``; the node must take the same name and the contract's topics.
+    replace: Mapping[str, NodeFactory] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -139,6 +158,27 @@ class GraphRunResult:
     def speed_factor(self) -> float:
         """:return: simulated seconds per wall-clock second."""
         return self.sim_seconds / self.wall_seconds if self.wall_seconds > 0 else float('inf')
+
+
+def _severity(level: str) -> LoggingSeverity:
+    """
+    Read an rcutils severity name.
+
+    :param level: e.g. 'warn' (any case).
+    :return: the severity.
+    :raises GraphError: for a name rcutils does not have.
+    """
+    try:
+        return LoggingSeverity[level.upper()]
+    except KeyError as err:
+        names = ', '.join(severity.name.lower() for severity in LoggingSeverity)
+        raise GraphError(f'log_level: {level!r} is not one of {names}') from err
+
+
+def _own_endpoints(node: Node) -> tuple[set[str], set[str]]:
+    """:return: the resolved topic names a node publishes and subscribes to, from the node."""
+    return ({publisher.topic_name for publisher in node.publishers},
+            {subscription.topic_name for subscription in node.subscriptions})
 
 
 def _overrides(values: dict[str, Any]) -> list[Parameter]:
@@ -185,13 +225,6 @@ class TimedNode(Protocol):
     def timer(self) -> FixedRateTimer | None: ...
 
     def get_name(self) -> str: ...
-
-
-class NodeFactory(Protocol):
-    """A registry node's class: it names itself, and takes its context and parameters."""
-
-    def __call__(self, *, context: Context | None = None,
-                 parameter_overrides: list[Parameter] | None = None) -> Node: ...
 
 
 # What signal.signal() returns: a handler, SIG_DFL/SIG_IGN (ints), or None.
@@ -266,21 +299,35 @@ def run_parameters(spec: NodeSpec, options: GraphOptions,
 class InProcessGraph:
     """The registry's nodes (recorder, planner, filter, controller, plant) in one process."""
 
-    def __init__(self, options: GraphOptions) -> None:
+    def __init__(self, options: GraphOptions, *, context: Context | None = None) -> None:
         """
         Create the context, the nodes and the executor (nothing moves until :meth:`run`).
 
         :param options: what to run.
+        :param context: an initialised context to build the nodes in (a test's; the caller
+            shuts it down); None: the graph creates and shuts down its own.
+        :raises GraphError: for a ``replace`` entry that is not a replaceable stage, a
+            replacement of the wrong name, or a context that is not initialised.
         """
+        unknown = sorted(set(options.replace) - set(REPLACEABLE_NODES))
+        if unknown:
+            raise GraphError(f'replace: {", ".join(unknown)} cannot be replaced (the graph '
+                             f'drives the plant and the recorder itself); replaceable: '
+                             f'{", ".join(REPLACEABLE_NODES)}')
+        if context is not None and not context.ok():
+            raise GraphError('the context given to the in-process graph is not initialised '
+                             '(rclpy.init(context=...) first)')
         self.options = options
-        self.context = Context()
-        # rclpy's own SIGINT handler would only shut the context down (the run went on here);
-        # with it off, run() handles SIGINT/SIGTERM itself and closes the bag.
-        rclpy.init(
-            args=['--ros-args', '--log-level', options.log_level],
-            context=self.context,
-            signal_handler_options=SignalHandlerOptions.NO,
-        )
+        self._owns_context = context is None
+        self.context = Context() if context is None else context
+        if self._owns_context:
+            # rclpy's own SIGINT handler would only shut the context down (the run went on
+            # here); with it off, run() handles SIGINT/SIGTERM itself and closes the bag.
+            rclpy.init(
+                args=['--ros-args', '--log-level', options.log_level],
+                context=self.context,
+                signal_handler_options=SignalHandlerOptions.NO,
+            )
         self.nodes: list[Node] = []
         self.nodes_by_name: dict[str, Node] = {}
         self._executor: Executor | None = None
@@ -320,13 +367,16 @@ class InProcessGraph:
         # recorded at the publishers (test_graph compares the two).
         for spec in _BUILD_ORDER:
             overrides = _overrides(run_parameters(spec, options, plant_duration_s))
-            node = node_class(spec)(context=self.context, parameter_overrides=overrides)
+            factory = options.replace.get(spec.name) or node_class(spec)
+            if not self._owns_context:
+                # The context's --log-level is its owner's: the run's level per node instead,
+                # set by name before the node logs its first line.
+                rclpy.logging.set_logger_level(spec.name, _severity(options.log_level))
+            node = factory(context=self.context, parameter_overrides=overrides)
+            self._check_built(spec.name, node)
             self.nodes.append(node)
             self.nodes_by_name[spec.name] = node
         self.recorder = self._node(RECORDER, RecorderNode)
-        self.planner = self._node(PLANNER, PlannerNode)
-        self.safety_filter = self._node(SAFETY_FILTER, SafetyFilterNode)
-        self.controller = self._node(VELOCITY_CONTROLLER, VelocityControllerNode)
         self.plant = self._node(ENDOSCOPE_PLANT, EndoscopePlantNode)
         if lockstep:
             # Each sim-time node's TimeSource subscribes to /clock (unless they share one).
@@ -337,6 +387,48 @@ class InProcessGraph:
         self._executor = make_executor(options.executor, context=self.context)
         for node in self.nodes:
             self._executor.add_node(node)
+
+    def _check_built(self, name: str, node: object) -> None:
+        """
+        Check that a factory built a node of the registry's name in the graph's context.
+
+        :param name: the registry name.
+        :param node: what the factory returned.
+        :raises GraphError: naming what is wrong (the node is destroyed).
+        """
+        problem = None
+        if not isinstance(node, Node):
+            problem = f'returned a {type(node).__name__}, not an rclpy Node'
+        elif node.get_name() != name:
+            problem = (f"built a node named {node.get_name()!r}: the graph and the other nodes' "
+                       f'publisher checks know it as {name!r}')
+        elif node.context is not self.context:
+            problem = "built its node in another context than the graph's"
+        if problem is None:
+            return
+        if isinstance(node, Node):
+            node.destroy_node()
+        raise GraphError(f'replace[{name!r}] {problem}')
+
+    @property
+    def replaced(self) -> tuple[str, ...]:
+        """:return: the stages this graph runs a replacement for."""
+        return tuple(name for name in REPLACEABLE_NODES if name in self.options.replace)
+
+    @property
+    def planner(self) -> PlannerNode:
+        """:return: our planner node (GraphError when it was replaced)."""
+        return self._node(PLANNER, PlannerNode)
+
+    @property
+    def safety_filter(self) -> SafetyFilterNode:
+        """:return: our safety filter node (GraphError when it was replaced)."""
+        return self._node(SAFETY_FILTER, SafetyFilterNode)
+
+    @property
+    def controller(self) -> VelocityControllerNode:
+        """:return: our velocity controller node (GraphError when it was replaced)."""
+        return self._node(VELOCITY_CONTROLLER, VelocityControllerNode)
 
     def _node(self, name: str, kind: type[NodeT]) -> NodeT:
         """
@@ -441,11 +533,58 @@ class InProcessGraph:
 
         :return: one line per missing publisher or subscription; empty: connected.
         """
-        expected = expected_endpoints(self.nodes_by_name, recorded=self.recorder.subscribed_topics,
-                                      clock_readers=self._clock_readers,
-                                      sim_clock=self.options.mode is RunMode.LOCKSTEP)
+        expected = self._without_absent_replacement_ends(expected_endpoints(
+            self.nodes_by_name, recorded=self.recorder.subscribed_topics,
+            clock_readers=self._clock_readers, sim_clock=self.options.mode is RunMode.LOCKSTEP))
         seen = graph_endpoints(self.plant, expected)
         return [str(link) for link in missing_links(expected, seen)]
+
+    def _without_absent_replacement_ends(
+            self, expected: dict[str, Endpoints]) -> dict[str, Endpoints]:
+        """
+        Expect of a replacement only the contract endpoints it created.
+
+        A user's stage need not publish everything ours does (a pass-through filter has no
+        /barrier): waiting for it would never connect. What it lacks is in
+        :meth:`replacement_gaps`; every endpoint it has must still match.
+
+        :param expected: the registry's endpoints.
+        :return: them without the replacements' absent ones.
+        """
+        if not self.replaced:
+            return expected
+        trimmed = dict(expected)
+        for name in self.replaced:
+            publishes, subscribes = _own_endpoints(self.nodes_by_name[name])
+            node = self.nodes_by_name[name]
+            for topic, ends in trimmed.items():
+                resolved = node.resolve_topic_name(node_topic(topic))
+                trimmed[topic] = Endpoints(
+                    tuple(end for end in ends.publishers
+                          if end != name or resolved in publishes),
+                    tuple(end for end in ends.subscribers
+                          if end != name or resolved in subscribes))
+        return trimmed
+
+    def replacement_gaps(self) -> dict[str, list[str]]:
+        """
+        Say which of its registry endpoints each replacement does not have.
+
+        :return: stage name -> e.g. ['no publisher of /barrier'] (only stages with gaps).
+        """
+        gaps: dict[str, list[str]] = {}
+        registry = expected_endpoints(self.replaced, recorded=(),
+                                      sim_clock=self.options.mode is RunMode.LOCKSTEP)
+        for name in self.replaced:
+            node = self.nodes_by_name[name]
+            publishes, subscribes = _own_endpoints(node)
+            for topic, ends in registry.items():
+                resolved = node.resolve_topic_name(node_topic(topic))
+                if name in ends.publishers and resolved not in publishes:
+                    gaps.setdefault(name, []).append(f'no publisher of {topic}')
+                if name in ends.subscribers and resolved not in subscribes:
+                    gaps.setdefault(name, []).append(f'no subscription of {topic}')
+        return gaps
 
     def _foreign_topics(self) -> list[str]:
         """:return: the topics recorded at the publishers that also have other publishers."""
@@ -608,8 +747,10 @@ class InProcessGraph:
         """
         if self.options.mode is RunMode.LOCKSTEP:
             return ()
-        # A node with a phase runs a FixedRateTimer on it (declare_loop_settings).
-        return tuple(cast(TimedNode, self.nodes_by_name[spec.name]) for spec in _TIMED_SPECS)
+        # A node with a phase runs a FixedRateTimer on it (declare_loop_settings); a
+        # replacement keeps its own timing.
+        return tuple(cast(TimedNode, self.nodes_by_name[spec.name]) for spec in _TIMED_SPECS
+                     if spec.name not in self.options.replace)
 
     def _stop_timers(self) -> None:
         # In causal order: the plant's first, so nothing moves once the others stop.
@@ -678,9 +819,29 @@ class InProcessGraph:
             if time.monotonic() > deadline:
                 raise GraphError(f'recorder missing messages after the run: {missing}')
             self.executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
+        if self.replaced:
+            self._drain_uncounted(deadline)
+
+    def _drain_uncounted(self, deadline: float) -> None:
+        """
+        Spin until the recorder has received nothing new for a while (replacements' topics).
+
+        A replacement's publishers count nothing: the recorder is drained of them once its
+        counts stay still for REPLACEMENT_QUIET_S (in one process a message takes ~1 ms).
+
+        :param deadline: monotonic time to give up at (the counted drain's).
+        """
+        counts = self.recorder.received_counts
+        last, still_since = dict(counts), time.monotonic()
+        while time.monotonic() - still_since < REPLACEMENT_QUIET_S:
+            if time.monotonic() > deadline:
+                return
+            self.executor.spin_once(timeout_sec=SPIN_TIMEOUT_S / 5)
+            if counts != last:
+                last, still_since = dict(counts), time.monotonic()
 
     def close(self) -> None:
-        """Destroy the nodes and the executor, shut the context down; idempotent."""
+        """Destroy the nodes and the executor, shut its own context down; idempotent."""
         for node in self.nodes:
             close = getattr(node, 'close', None)
             if close is not None:
@@ -693,7 +854,7 @@ class InProcessGraph:
         if self._executor is not None:
             self._executor.shutdown()
             self._executor = None
-        if self.context.ok():
+        if self._owns_context and self.context.ok():
             rclpy.shutdown(context=self.context)
 
     def __enter__(self) -> InProcessGraph:
