@@ -19,6 +19,7 @@
     input_timeout: 0.05         # s, an older /ee_pose gives a zero desired velocity
     trail_period: 0.1           # s between tip trail updates on /markers
     trail_points: 600           # tip trail length on /markers
+    reference: ''               # time or progress ('' = the scenario's, else time)
     diagnostics_period: 1.0     # s between /diagnostics reports
 
 /**/safety_filter:
@@ -59,6 +60,7 @@
     wait_for_recorder: true     # autostart: also wait for a recorder on the per-tick topics
     wait_for_graph: true        # realtime: start once the loop is connected (false: at once)
     latency_trace: ''           # CSV of every command received, with its arrival ('' = off)
+    reference: ''               # as the planner's: a progress run's default length is longer
     diagnostics_period: 1.0     # s
 
 /**/recorder:

@@ -41,6 +41,21 @@ def test_random_scenarios_are_summarised(capsys) -> None:
     assert overall['group'] == 'all'
     assert overall['runs'] == 3
     assert overall['unsafe_runs'] == 0
+    assert result['reference'] == 'time'
+    # 1.5 s is too short for any cut: every run is listed, with verify's reason.
+    assert overall['tasks_not_done'] == 3 == len(result['tasks_not_done'])
+    assert all('was not made' in run['reasons'][0] for run in result['tasks_not_done'])
+
+
+def test_a_progress_study_says_why_each_cut_was_not_made(capsys) -> None:
+    """Seed 16 with a progress reference: held against a margin, and said so."""
+    assert esd_main(['robustness', 'random', '--seeds', '1', '--first-seed', '16',
+                     '--reference', 'progress', '--jobs', '1', '--json']) == 0
+    result = _last_json(capsys)
+    assert result['reference'] == 'progress'
+    [run] = result['tasks_not_done']
+    assert run['seed'] == 16
+    assert 'held against a margin' in run['reasons'][0], run
 
 
 def test_bad_disturbance_is_bad_input(capsys) -> None:

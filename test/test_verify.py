@@ -467,7 +467,7 @@ def test_json_has_every_section(tmp_path: Path, capsys: pytest.CaptureFixture[st
     assert set(verdict) == {
         'source', 'scenario', 'scenario_source', 'samples', 'duration', 'tolerance',
         'constraints', 'cuts', 'message_counts', 'alpha', 'alpha_source', 'tracking',
-        'conservatism', 'completeness', 'warnings', 'safe', 'verdict', 'truncated',
+        'theorem', 'conservatism', 'completeness', 'warnings', 'safe', 'verdict', 'truncated',
         'disturbance', 'disturbance_torque_bound', 'exit_code', 'reasons', 'findings',
         'sample_check', 'coverage', 'task', 'integrity', 'scenario_candidates',
         'parameter_changes', 'faults', 'namespace',

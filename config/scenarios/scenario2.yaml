@@ -1,5 +1,7 @@
-# Paper scenario 2 (Fig. 5b): two tumors in close proximity (1.5 mm between their margins); one
-# marking point of the target lies inside the margin of the tumor that must be preserved.
+# Scenario 2 of the paper (Fig. 5b). From the paper: two tumors in close proximity, one marking
+# point of the target inside the margin of the tumor that must be preserved, alpha 0.4. Ours: every
+# number below but alpha (1.5 mm between the margins, centres, start, speed, marking circle, the
+# unsafe point's position; docs/fidelity.md).
 name: scenario2
 description: "Two close tumors, one marking point inside the preserved tumor's margin"
 start: [0.0075, 0.0, 0.032]

@@ -1,5 +1,6 @@
-# Paper scenario 3 (Fig. 5c): scenario 2 plus two unsafe marking points inside the target's own
-# margin. The default scenario of `esd sim`.
+# Scenario 3 of the paper (Fig. 5c). From the paper: scenario 2 plus two unsafe marking points
+# inside the target's own margin, alpha 0.4. Ours: every number below but alpha, as in scenario 2
+# (docs/fidelity.md). The default scenario of `esd sim`.
 name: scenario3
 description: "Two close tumors, one unsafe point in the preserved margin, two in the target's"
 start: [0.0075, 0.0, 0.032]

@@ -1,11 +1,12 @@
-# Paper scenario 4 (Fig. 7): scenario 3 with a depth constraint: once inside the outer sphere of
-# radius 4.5 mm around the target, the tip must stay inside it (cutting depth), while still
-# staying out of both margins. A larger alpha, as in the paper, for the narrower safe region.
+# Scenario 4 of the paper (Fig. 7). From the paper: scenario 3 with a depth constraint (once inside
+# an outer sphere around the target, the tip must stay inside it, while still staying out of both
+# margins) and alpha 1.5 for the narrower safe region. Ours: the sphere's radius, 4.5 mm, and
+# every other number, as in scenario 3 (docs/fidelity.md).
 name: scenario4
 description: "Scenario 3 plus a depth shell around the target (alpha 1.5)"
 start: [0.0075, 0.0, 0.032]
 speed: 0.002
-alpha: 1.5
+alpha: 1.5                      # 1/s, the paper's (Fig. 7)
 tumors:
   - name: target
     center: [0.0, 0.0, 0.032]
@@ -25,4 +26,4 @@ tumors:
     remove: false
 depth:
   tumor: target
-  radius: 0.0045
+  radius: 0.0045                # m (ours; the paper gives no radius)

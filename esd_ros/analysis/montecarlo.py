@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from esd_ros.analysis.verify import verify_trajectory
+from esd_ros.contract.modes import ReferenceMode
 from esd_ros.contract.units import MM_PER_M
 from esd_ros.core.disturbance import DisturbanceSpec, disturbance_bound
 from esd_ros.core.scenario import Scenario
@@ -41,6 +42,7 @@ class RunOutcome:
     swept_degrees: float    # around the (first) removed tumor
     torque_bound: float     # ||d||_inf of the run (0 for none)
     facts: dict[str, Any]   # what was drawn (random scenarios)
+    task_problems: tuple[str, ...] = ()   # verify's: why the task was not done (if not)
 
 
 def _judge(scenario: Scenario, config: SimConfig, seed: int, variant: str,
@@ -56,6 +58,7 @@ def _judge(scenario: Scenario, config: SimConfig, seed: int, variant: str,
         swept_degrees=report.cuts[0].swept_degrees if report.cuts else 0.0,
         torque_bound=disturbance_bound(config.disturbance) if config.disturbance else 0.0,
         facts=facts,
+        task_problems=tuple(report.task.problems) if report.task is not None else (),
     )
 
 
@@ -74,16 +77,19 @@ def disturbed_run(scenario: Scenario, config: SimConfig, seed: int, variant: str
     return _judge(scenario, seeded, seed, variant, {})
 
 
-def random_run(seed: int, config: SimConfig) -> RunOutcome:
+def random_run(seed: int, config: SimConfig,
+               reference: ReferenceMode | None = None) -> RunOutcome:
     """
     Run one random scenario (a process-pool task).
 
     :param seed: the scenario's seed.
     :param config: the sim configuration (its alpha is overridden by the scenario's).
+    :param reference: how the reference moves (None: the generated scenario's, time).
     :return: the outcome, with what was drawn in ``facts``.
     """
     generated = random_scenario(seed)
-    scenario = generated.scenario
+    scenario = (generated.scenario if reference is None
+                else generated.scenario.with_overrides(reference=reference))
     facts = {
         'tumors': len(scenario.tumors),
         'unsafe_points': generated.unsafe_points,
@@ -193,5 +199,6 @@ def _random_row(label: str, runs: Sequence[RunOutcome]) -> dict[str, Any]:
         'unsafe_runs': sum(run.violations > 0 for run in runs),
         'worst_min_h_m': float(minima.min()),
         'median_swept_deg': float(np.median([run.swept_degrees for run in runs])),
+        'tasks_not_done': sum(bool(run.task_problems) for run in runs),
         'alpha_range': (float(min(alphas)), float(max(alphas))),
     }

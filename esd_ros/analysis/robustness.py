@@ -25,6 +25,7 @@ from esd_ros.analysis.montecarlo import (
     summarize_random,
     summarize_variants,
 )
+from esd_ros.contract.modes import ReferenceMode
 from esd_ros.core.disturbance import DisturbanceSpec
 from esd_ros.core.planner import reference_waypoints
 from esd_ros.core.robot import EndoscopeRobot
@@ -114,7 +115,8 @@ def disturbance_study(
 
 
 def random_study(spec: DisturbanceSpec, seeds: Sequence[int], *, duration: float | None = None,
-                 jobs: int = 1, progress: bool = False) -> dict[str, Any]:
+                 jobs: int = 1, progress: bool = False,
+                 reference: ReferenceMode | None = None) -> dict[str, Any]:
     """
     Run one random scenario per seed.
 
@@ -123,13 +125,19 @@ def random_study(spec: DisturbanceSpec, seeds: Sequence[int], *, duration: float
     :param duration: run length (s); None: each scenario's.
     :param jobs: worker processes.
     :param progress: print progress on stderr.
-    :return: the study's result (JSON-able): rows per group of scenarios.
+    :param reference: how the reference moves (None: the generated scenarios', time).
+    :return: the study's result (JSON-able): rows per group of scenarios, and every run whose
+        task was not done with verify's reasons.
     """
     config = SimConfig(duration=duration, disturbance=spec)
-    outcomes = run_parallel([(random_run, (seed, config)) for seed in seeds], jobs=jobs,
-                            progress=progress)
+    outcomes = run_parallel([(random_run, (seed, config, reference)) for seed in seeds],
+                            jobs=jobs, progress=progress)
+    not_done = [{'seed': run.seed, 'swept_deg': run.swept_degrees,
+                 'reasons': list(run.task_problems)}
+                for run in sorted(outcomes, key=lambda run: run.seed) if run.task_problems]
     return {'study': 'random scenarios', 'disturbance': spec.to_spec(),
-            'rows': summarize_random(outcomes)}
+            'reference': (reference or ReferenceMode.TIME).value,
+            'rows': summarize_random(outcomes), 'tasks_not_done': not_done}
 
 
 def study_unsafe(result: dict[str, Any]) -> bool:

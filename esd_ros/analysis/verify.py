@@ -45,6 +45,13 @@ topic is used when it is there, and its section is empty, with a warning, when i
   realtime (the plant's recorded ``mode``; without one, a /safe_twist stamped at no plant tick)
   each /ee_twist with the latest /safe_twist at or before it, within the velocity controller's
   input timeout.
+* **Theorem 3** (/ee_pose, /ee_twist, /safe_twist, the controller's kd in /diagnostics): each
+  precondition of the paper's safety theorem as the bag establishes it, refutes it, or cannot
+  measure it: ``lambda > alpha`` (the estimate above), the ``S_V`` initial-condition test with
+  its constants and their sources, Assumption 2 (refutable, never established, from one bag),
+  the ISS gap ``grad h . (x' - xs')`` with its ISSf bound, the filter's own promise; and a
+  conclusion that claims the theorem's guarantee only when every precondition holds (see
+  :mod:`esd_ros.analysis.theorem`). It does not change the verdict: safety is what is measured.
 * **the cut** (/ee_pose, /reference_path): degrees swept around each removed tumor, clearance to
   its margin, deviation from the reference path during its loop.
 * **conservatism** (/safe_twist, /desired_twist, /reference): how often the filter changed the
@@ -82,6 +89,14 @@ from esd_ros.analysis.rates import (
     TrackingReport,
     velocity_loop_rate,
 )
+from esd_ros.analysis.theorem import (
+    Gains,
+    TheoremReport,
+    format_theorem,
+    judge_theorem,
+    parse_gains,
+    safe_velocity_condition,
+)
 from esd_ros.bags.reader import (
     BagContents,
     BagReader,
@@ -106,7 +121,7 @@ from esd_ros.contract.exit_codes import (
     EXIT_UNSAFE,
     EXIT_UNVERIFIABLE,
 )
-from esd_ros.contract.modes import RunMode
+from esd_ros.contract.modes import ReferenceMode, RunMode
 from esd_ros.contract.topics import (
     CLOCK,
     DESIRED_TWIST,
@@ -131,7 +146,13 @@ from esd_ros.contract.units import MM_PER_M, MS_PER_S, NS_PER_S
 from esd_ros.core.barriers import Barrier, BarrierKind, LatchRule, tumor_label
 from esd_ros.core.defaults import DEFAULT_ALPHA, DEFAULT_CHECK_TOLERANCE, DEFAULT_INPUT_TIMEOUT_S
 from esd_ros.core.disturbance import NOMINAL_SPEC
-from esd_ros.core.planner import CutPlanner, circle_basis, marking_plane_normal
+from esd_ros.core.planner import (
+    DEFAULT_PROGRESS_LEAD_M,
+    CutPlanner,
+    circle_basis,
+    marking_plane_normal,
+    tip_progress,
+)
 from esd_ros.core.safe_set import SafeSet, activation_mask_over_time
 from esd_ros.core.scenario import Scenario, ScenarioError, parse_recorded_scenario
 
@@ -170,6 +191,10 @@ MAX_PLAUSIBLE_POSITION_M = 1.0
 # may take off the closing of the loop).
 MIN_PATH_LENGTH_M = 1e-4
 MIN_SWEPT_DEGREES = 330.0
+# m: a progress run's tip this close to the path's end has finished it
+PROGRESS_END_TOLERANCE_M = 0.05e-3
+# s: a progress run's tip that came no further for this long was held (not merely slow)
+PROGRESS_STALL_S = 2.0
 # Points x segments evaluated at once when measuring the distance to the reference path.
 _DISTANCE_BLOCK = 1_000_000
 STRING_TYPE = 'std_msgs/msg/String'
@@ -196,6 +221,8 @@ STAMPS_RECORD = 'record'
 PLANT_TICK_TOPICS = (EE_POSE, EE_TWIST, JOINT_STATES, CLOCK)
 STATUS_NAME_PREFIX = 'esd_ros/'   # a node's DiagnosticStatus name: the prefix and its name
 PLANT_STATUS_NAME = STATUS_NAME_PREFIX + ENDOSCOPE_PLANT
+CONTROLLER_STATUS_NAME = STATUS_NAME_PREFIX + VELOCITY_CONTROLLER
+GAINS_KEY = 'kd'               # the velocity controller's gains, in /diagnostics and a parameter
 MODE_KEY = 'mode'
 INPUT_TIMEOUT_KEY = 'input_timeout_s'
 DISTURBANCE_KEY = 'disturbance'
@@ -546,6 +573,10 @@ class RecordingFacts:
     run_mode: str | None = None            # the plant's /diagnostics mode (a RunMode value)
     # Per DiagnosticStatus name, the input_timeout_s the node reported (realtime nodes do).
     input_timeouts: dict[str, float] = field(default_factory=dict)
+    # Every distinct kd the velocity controller reported (/diagnostics) or was set to
+    # (/parameter_events), in order: Theorem 3's model constants are for these gains.
+    controller_gains: tuple[Gains, ...] = ()
+    controller_gains_source: str = ''      # the topics they were read from
 
     def input_timeout_ns(self, node: str) -> int:
         """
@@ -572,6 +603,7 @@ class VerificationReport:
     alpha_source: str = 'default'
     scenario_source: str = SCENARIO
     tracking: TrackingReport | None = None
+    theorem: TheoremReport | None = None   # Theorem 3's preconditions on this bag
     conservatism: ConservatismReport | None = None
     completeness: CompletenessReport | None = None
     warnings: tuple[str, ...] = field(default_factory=tuple)
@@ -1095,7 +1127,35 @@ def _coverage(
     )
 
 
-def _task(positions: np.ndarray, cuts: Sequence[CutReport]) -> TaskReport:
+def progress_stall(planner: CutPlanner, times: np.ndarray, positions: np.ndarray) -> str:
+    """
+    Say why a progress run's tip did not get to the end of the path.
+
+    :param planner: the run's planner (its path).
+    :param times: (N,) sample times (s).
+    :param positions: (N, 3) tip positions (m).
+    :return: where its progress stopped, and whether it was still moving at the end.
+    """
+    path = planner.path
+    progress = tip_progress(path, positions)
+    if not progress.size:
+        return 'no tip sample'
+    last = float(progress[-1])
+    if last >= path.length - PROGRESS_END_TOLERANCE_M:
+        return f'the tip reached the end of the path ({path.length * MM_PER_M:.3f} mm)'
+    moving = np.flatnonzero(progress < last - PROGRESS_END_TOLERANCE_M)
+    since = float(times[moving[-1] + 1]) if moving.size else float(times[0])
+    where = (f'the tip got {last * MM_PER_M:.3f} of {path.length * MM_PER_M:.3f} mm along the '
+             'path')
+    if float(times[-1]) - since >= PROGRESS_STALL_S:
+        return (f'{where}, and came no further from t = {since:.3f} s to the end '
+                f'({float(times[-1]):.3f} s): held against a margin, the reference (at most '
+                f'{DEFAULT_PROGRESS_LEAD_M * MM_PER_M:g} mm ahead) could not pull it on')
+    return f'{where}, still advancing when the run ended: the run was too short'
+
+
+def _task(positions: np.ndarray, cuts: Sequence[CutReport], *,
+          progress_note: str | None = None) -> TaskReport:
     """Judge whether the tip moved and every removed tumor was cut around."""
     length = float(np.sum(np.linalg.norm(np.diff(positions, axis=0), axis=1))) \
         if len(positions) > 1 else 0.0
@@ -1106,7 +1166,8 @@ def _task(positions: np.ndarray, cuts: Sequence[CutReport]) -> TaskReport:
     for cut in cuts:
         if not cut.swept_degrees >= MIN_SWEPT_DEGREES:
             problems.append(f'the cut around {cut.tumor} was not made: {cut.swept_degrees:.1f} '
-                            f'deg swept (at least {MIN_SWEPT_DEGREES:g} deg expected)')
+                            f'deg swept (at least {MIN_SWEPT_DEGREES:g} deg expected)'
+                            + ('' if progress_note is None else f'; {progress_note}'))
     return TaskReport(length, MIN_PATH_LENGTH_M, MIN_SWEPT_DEGREES, tuple(problems))
 
 
@@ -1118,10 +1179,20 @@ def _cuts(
     if signals.reference_path is not None and len(signals.reference_path):
         path_points, path_source = signals.reference_path, REFERENCE_PATH
     by_label = {barrier.label: barrier for barrier in safe_set.barriers}
+    # A progress reference reaches each loop when the tip does: the loop is where the tip's
+    # progress along the path is, not when the reference would be there on time.
+    progress = (tip_progress(planner.path, positions)
+                if scenario.reference is ReferenceMode.PROGRESS else None)
     cuts = []
     for window in planner.loop_windows:
         tumor = scenario.tumor(window.tumor)
-        in_window = (times >= window.start_time) & (times <= window.end_time)
+        if progress is None:
+            in_window = (times >= window.start_time) & (times <= window.end_time)
+        else:
+            # From within the lead of the loop's first point: a first point inside the margin
+            # is never reached, and the tip's progress passes it only once it slides on.
+            in_window = ((progress >= window.start_arc - DEFAULT_PROGRESS_LEAD_M)
+                         & (progress <= window.end_arc))
         relative = positions[in_window] - np.asarray(tumor.center)
         e1, e2, _ = circle_basis(tuple(marking_plane_normal(tumor)))
         angles = np.arctan2(relative @ e2, relative @ e1)
@@ -1290,7 +1361,12 @@ def verify_trajectory(
 
     planner = CutPlanner(scenario)
     cuts = _cuts(scenario, safe_set, planner, times, positions, signals)
-    task = _task(positions, cuts)
+    # A progress run that did not cut around a tumor says where and why its tip stopped.
+    progress_note = (progress_stall(planner, times, positions)
+                     if scenario.reference is ReferenceMode.PROGRESS
+                     and any(not cut.swept_degrees >= MIN_SWEPT_DEGREES for cut in cuts)
+                     else None)
+    task = _task(positions, cuts, progress_note=progress_note)
     coverage = _coverage(time_ns, start_ns, start_source, scenario, planner, facts)
     own.extend(_finding(Verdict.INCOMPLETE, problem) for problem in coverage.problems)
     own.extend(_finding(Verdict.TASK_NOT_DONE, problem) for problem in task.problems)
@@ -1321,6 +1397,9 @@ def verify_trajectory(
             warnings.append('velocity loop: no tracking error in the bag: lambda not estimated')
     else:
         warnings.append(f'no {EE_TWIST} or no {SAFE_TWIST}: lambda not estimated')
+    theorem = _theorem(safe_set, time_ns, start_ns, positions, values, enforced, signals,
+                       alphas, alpha, alpha_source, tracking, period_ns, commands, facts,
+                       tolerance, realtime)
     if realtime:
         conservatism = _conservatism_latest(scenario, start_ns, time_ns, positions, signals,
                                             facts.input_timeout_ns(SAFETY_FILTER))
@@ -1343,6 +1422,7 @@ def verify_trajectory(
         alpha_source=alpha_source,
         scenario_source=scenario_source,
         tracking=tracking,
+        theorem=theorem,
         conservatism=conservatism,
         completeness=completeness,
         warnings=tuple(warnings),
@@ -1351,6 +1431,54 @@ def verify_trajectory(
         task=task,
         parameter_changes=tuple(_parameter_changes(facts.parameter_events, alpha, start_ns)),
         findings=(*findings, *own),
+    )
+
+
+def _theorem(
+    safe_set: SafeSet,
+    time_ns: np.ndarray,
+    start_ns: int,
+    positions: np.ndarray,
+    values: np.ndarray,
+    enforced: np.ndarray,
+    signals: RunSignals,
+    alphas: np.ndarray,
+    alpha: float,
+    alpha_source: str,
+    tracking: TrackingReport | None,
+    period_ns: int,
+    commands: Sequence[CommandConditionReport | None],
+    facts: RecordingFacts,
+    tolerance: float,
+    realtime: bool,
+) -> TheoremReport | None:
+    """Judge Theorem 3's preconditions on the judged samples (None: no sample judged)."""
+    if not len(positions):
+        return None
+    largest = float(alphas.max()) if alphas.size else alpha
+    source = alpha_source if largest == alpha else f'{alpha_source}; the largest in force'
+    if signals.safe_velocity is None:
+        condition = safe_velocity_condition(None, f'no {SAFE_TWIST} in the bag')
+    elif realtime:
+        condition = safe_velocity_condition(None, f'realtime stamps do not say which {EE_POSE} '
+                                            'each was computed at')
+    else:
+        condition = safe_velocity_condition(
+            [(item.samples, item.violations) for item in commands if item is not None])
+    return judge_theorem(
+        safe_set.barriers, time_ns, start_ns, positions, values, enforced,
+        measured=signals.measured_velocity,
+        safe=signals.safe_velocity,
+        alpha=largest,
+        alpha_source=source,
+        tracking=tracking,
+        period_ns=period_ns,
+        alphas=alphas,
+        gains=facts.controller_gains,
+        gains_source=facts.controller_gains_source,
+        safe_velocity=condition,
+        tolerance=tolerance,
+        max_age_ns=facts.input_timeout_ns(VELOCITY_CONTROLLER) if realtime else None,
     )
 
 
@@ -1595,6 +1723,7 @@ def verify_bag(
     diagnostics = _recorded_diagnostics(contents)
     events, events_recorded = _parameter_events(contents, notes)
     run_start, run_start_source = _run_start(contents)
+    gains, gains_source = _controller_gains(diagnostics.gains, events)
     facts = RecordingFacts(
         run_start_ns=run_start,
         run_start_source=run_start_source,
@@ -1605,6 +1734,8 @@ def verify_bag(
         parameter_events_recorded=events_recorded,
         run_mode=diagnostics.run_mode,
         input_timeouts=diagnostics.input_timeouts,
+        controller_gains=gains,
+        controller_gains_source=gains_source,
     )
     integrity = contents.integrity
     common.extend(_finding(Verdict.UNVERIFIABLE, f'integrity: {problem}')
@@ -1755,6 +1886,7 @@ class _DiagnosticsFacts:
     run_mode: str | None = None
     input_timeouts: dict[str, float] = field(default_factory=dict)
     sent: SentCounts = field(default_factory=SentCounts)
+    gains: tuple[Gains, ...] = ()     # the velocity controller's kd reports, distinct, in order
 
 
 def _number(text: str | None) -> float | None:
@@ -1777,6 +1909,7 @@ def _recorded_diagnostics(contents: BagContents) -> _DiagnosticsFacts:
     mode: str | None = None
     timeouts: dict[str, float] = {}
     final_sent: dict[str, dict[str, int]] = {}    # node -> its final report's sent counts
+    gains: list[Gains] = []
     reporting: set[str] = set()                   # nodes whose reports carry sent counts
     for data in records.data:
         try:
@@ -1799,6 +1932,10 @@ def _recorded_diagnostics(contents: BagContents) -> _DiagnosticsFacts:
                 reporting.add(status.name)
                 if values.get(DIAGNOSTICS_FINAL_KEY) == str(True):
                     final_sent[status.name] = sent
+            if status.name == CONTROLLER_STATUS_NAME and GAINS_KEY in values:
+                reported = parse_gains(values[GAINS_KEY])
+                if reported is not None and reported not in gains:
+                    gains.append(reported)
             if status.name != PLANT_STATUS_NAME:
                 continue
             mode = mode or values.get(MODE_KEY)
@@ -1814,7 +1951,25 @@ def _recorded_diagnostics(contents: BagContents) -> _DiagnosticsFacts:
             totals[topic] = totals.get(topic, 0) + count
     sent_counts = SentCounts(totals, tuple(sorted(reporting - set(final_sent))))
     return _DiagnosticsFacts(disturbance, bound, rate if rate and rate > 0 else None,
-                             until_stopped, dropped, faults, mode, timeouts, sent_counts)
+                             until_stopped, dropped, faults, mode, timeouts, sent_counts,
+                             tuple(gains))
+
+
+def _controller_gains(reported: Sequence[Gains],
+                      events: Sequence[ParameterEventRecord]) -> tuple[tuple[Gains, ...], str]:
+    """:return: the distinct kd the controller reported or was set to, and the topics said so."""
+    gains = list(reported)
+    topics = [DIAGNOSTICS] if gains else []
+    for event in events:
+        if event.node.rsplit('/', 1)[-1] != VELOCITY_CONTROLLER or event.name != GAINS_KEY:
+            continue
+        value = parse_gains(event.value)
+        if value is not None and value not in gains:
+            gains.append(value)
+            if PARAMETER_EVENTS not in topics:
+                topics.append(PARAMETER_EVENTS)
+    source = f'as {VELOCITY_CONTROLLER} reported it in {" and ".join(topics)}' if topics else ''
+    return tuple(gains), source
 
 
 def _parameter_value(value: Any) -> tuple[str, float | None]:
@@ -1977,6 +2132,8 @@ def format_report(report: VerificationReport) -> str:
     tracking = report.tracking
     if tracking is not None and tracking.lambda_fit is not None:
         lines.append(_tracking_line(tracking))
+    if report.theorem is not None:
+        lines.extend(format_theorem(report.theorem))
     for cut in report.cuts:
         lines.append(
             f'cut around {cut.tumor}: {cut.swept_degrees:.1f} deg swept, clearance to the margin '
@@ -2075,8 +2232,8 @@ def _tracking_line(tracking: TrackingReport) -> str:
     else:
         fit = f'{tracking.lambda_fit:.1f} 1/s (fit)'
     return (f'velocity loop: lambda {fit}, {low}; '
-            f'lambda > alpha: {"yes" if tracking.precondition_met else "NO"} (Theorem 3)'
-            f'{paired}')
+            f'lambda > alpha: {"yes" if tracking.precondition_met else "NO"} (one of '
+            f"Theorem 3's preconditions, below){paired}")
 
 
 def format_verdict(report: VerificationReport) -> str:

@@ -179,6 +179,10 @@ class RunInput:
     scenario_path: Path  # the file the nodes load
     bag: Path            # the bag directory to create (its parent exists)
     created: tuple[Path, ...] = ()  # the bag's parents this check made, deepest first
+    # s: the run length to ask the nodes for (None: theirs). A progress reference's default
+    # depends on alpha: given once here, every node (and /scenario) has the same.
+    duration: float | None = None
+    reference: Any = None  # the --reference override (a ReferenceMode), or None
 
 
 def _refuse(message: str, cause: BaseException | None = None) -> NoReturn:
@@ -222,11 +226,20 @@ def check_run_input(args: argparse.Namespace) -> RunInput:
         problem = None if value is None else path_problem(value)
         if problem is not None:
             _refuse(f'{option}: {problem}')
+    from esd_ros.contract.modes import ReferenceMode
+    from esd_ros.core.planner import CutPlanner
+
+    reference_text = getattr(args, 'reference', None)
+    reference = None if reference_text is None else ReferenceMode.parse(reference_text)
     try:
         scenario = load_scenario(args.scenario)
-        effective = scenario.with_overrides(alpha=args.alpha, duration=args.duration)
+        effective = scenario.with_overrides(alpha=args.alpha, duration=args.duration,
+                                            reference=reference)
     except ScenarioError as err:
         _refuse(str(err), err)
+    duration = args.duration
+    if duration is None and effective.reference is ReferenceMode.PROGRESS:
+        duration = CutPlanner(effective).duration
     if args.alpha is None:
         alpha = DEFAULT_ALPHA if effective.alpha is None else effective.alpha
         problem = check_alpha(alpha, args.rate)
@@ -245,7 +258,7 @@ def check_run_input(args: argparse.Namespace) -> RunInput:
     except OSError as err:
         _refuse(f'bag path {bag}: cannot create its directory: {one_line(err)}', err)
     return RunInput(scenario=effective, scenario_path=resolve_scenario_path(args.scenario),
-                    bag=bag, created=created)
+                    bag=bag, created=created, duration=duration, reference=reference)
 
 
 def _holds_no_messages(bag: Path) -> bool:
@@ -362,6 +375,12 @@ def add_run_arguments(parser: argparse.ArgumentParser, *, default_mode: str) -> 
     parser.add_argument('--alpha', type=number, default=None,
                         help="CBF gain in 1/s (default: the scenario's; at most "
                         'esd_ros.core.bounds.alpha_limit at the rate)')
+    parser.add_argument('--reference', choices=['time', 'progress'], default=None,
+                        help="how the reference moves (default: the scenario's, else time): "
+                        'time, at the path speed (the default); progress, never more than '
+                        '2 mm of path ahead of the tip, so a tip the filter slows is waited '
+                        'for (default run length: 1.5x the path time + the CBF approach time '
+                        '+ 2 s)')
     parser.add_argument('--bag', default=None,
                         help='output bag directory (default: bags/<scenario>-<UTC timestamp>)')
     parser.add_argument('--rate', type=number, default=1000.0,

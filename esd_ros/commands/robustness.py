@@ -71,6 +71,7 @@ def command_robustness(args: argparse.Namespace) -> int:
 
     from esd_ros.analysis.montecarlo import RANDOM_SCENARIOS
     from esd_ros.analysis.robustness import disturbance_study, random_study, study_unsafe
+    from esd_ros.contract.modes import ReferenceMode
     from esd_ros.core.controller import DEFAULT_KD
     from esd_ros.core.disturbance import DisturbanceSpecError, parse_disturbance
     from esd_ros.core.scenario import ScenarioError, load_scenario
@@ -87,10 +88,14 @@ def command_robustness(args: argparse.Namespace) -> int:
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     if args.scenario == RANDOM_SCENARIOS:
         result = random_study(spec, seeds, duration=args.duration, jobs=args.jobs,
-                              progress=not args.json)
+                              progress=not args.json,
+                              reference=None if args.reference is None
+                              else ReferenceMode.parse(args.reference))
     else:
         try:
             scenario = load_scenario(args.scenario)
+            if args.reference is not None:
+                scenario = scenario.with_overrides(reference=ReferenceMode.parse(args.reference))
         except ScenarioError as err:
             error(str(err))
             return EXIT_BAD_INPUT
@@ -127,12 +132,16 @@ def format_result(result: dict[str, Any]) -> str:
             lines.append(f'{row["variant"]:<24}{row["runs"]:>6}{row["unsafe_runs"]:>8}'
                          f'{worst:>18.4f}{median:>19.4f}')
     else:
+        lines[0] += f', reference {result.get("reference", "time")}'
         lines.append(f'{"group":<28}{"runs":>6}{"unsafe":>8}{"worst min h (mm)":>18}'
-                     f'{"median swept (deg)":>20}')
+                     f'{"median swept (deg)":>20}{"cut not made":>14}')
         for row in result['rows']:
             worst = row['worst_min_h_m'] * MM_PER_M
             lines.append(f'{row["group"]:<28}{row["runs"]:>6}{row["unsafe_runs"]:>8}'
-                         f'{worst:>18.4f}{row["median_swept_deg"]:>20.1f}')
+                         f'{worst:>18.4f}{row["median_swept_deg"]:>20.1f}'
+                         f'{row.get("tasks_not_done", 0):>14}')
+        for run in result.get('tasks_not_done', []):
+            lines.append(f'  seed {run["seed"]}: {"; ".join(run["reasons"])}')
     return '\n'.join(lines)
 
 
@@ -158,6 +167,9 @@ def register(commands: argparse._SubParsersAction) -> None:
     parser.add_argument('--disturbance', default='none',
                         help='disturbance SPEC (see esd_ros/core/disturbance.py), e.g. '
                         "'torque=random:2e-5,2e-8,5e-9@5'")
+    parser.add_argument('--reference', choices=['time', 'progress'], default=None,
+                        help="how the reference moves (default: the scenario's, else time; "
+                        'progress waits for a tip the filter slows)')
     parser.add_argument('--duration', type=number, default=None,
                         help="run length in s (default: the scenario's)")
     parser.add_argument('--margin', type=number, default=None,

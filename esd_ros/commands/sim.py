@@ -43,8 +43,9 @@ def command_sim(args: argparse.Namespace) -> int:
         mode=RunMode.parse(args.mode),
         executor=ExecutorKind.parse(args.executor),
         rate_hz=args.rate,
-        duration=args.duration,
+        duration=checked.duration,
         alpha=args.alpha,
+        reference=checked.reference,
         log_level='info' if args.verbose else 'warn',
         node_parameters={'endoscope_plant': {'disturbance': disturbance.to_spec()}}
         if not disturbance.is_zero else {},

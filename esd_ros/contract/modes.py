@@ -21,3 +21,21 @@ class RunMode(enum.Enum):
         :raises ValueError: naming the accepted values.
         """
         return parse_choice(cls, text, 'mode')
+
+
+class ReferenceMode(enum.Enum):
+    """How the planner's reference point moves along the path."""
+
+    TIME = 'time'          # p_ref(t): at the path speed, whatever the tip does (the default)
+    PROGRESS = 'progress'  # at the path speed, never more than a bounded lead ahead of the tip
+
+    @classmethod
+    def parse(cls, text: str) -> ReferenceMode:
+        """
+        Parse a reference mode name.
+
+        :param text: 'time' or 'progress'.
+        :return: the mode.
+        :raises ValueError: naming the accepted values.
+        """
+        return parse_choice(cls, text, 'reference')

@@ -41,6 +41,7 @@ class RunParameter(enum.Enum):
     LOOP = 'loop'                # mode and rate_hz: it runs the graph's loop
     SIM_TIME = 'sim_time'        # use_sim_time in lockstep (lives on the plant's /clock)
     BAG = 'bag'                  # where to record
+    REFERENCE = 'reference'      # how the reference moves (time or progress) override
 
 
 @dataclass(frozen=True)
@@ -94,7 +95,7 @@ NODES: tuple[NodeSpec, ...] = (
              'records every contract topic to a rosbag2 MCAP bag'),
     NodeSpec(PLANNER, f'{_NODES_PACKAGE}.planner', 'PlannerNode', 0.25,
              frozenset({RunParameter.SCENARIO, RunParameter.ALPHA, RunParameter.DURATION,
-                        RunParameter.LOOP, RunParameter.SIM_TIME}),
+                        RunParameter.LOOP, RunParameter.SIM_TIME, RunParameter.REFERENCE}),
              'marking points, the reference path and the desired velocity',
              tick_output=DESIRED_TWIST),
     NodeSpec(SAFETY_FILTER, f'{_NODES_PACKAGE}.safety_filter', 'SafetyFilterNode', 0.5,
@@ -106,7 +107,8 @@ NODES: tuple[NodeSpec, ...] = (
              frozenset({RunParameter.LOOP, RunParameter.SIM_TIME}),
              'model-free joint efforts tracking the safe velocity', tick_output=JOINT_COMMAND),
     NodeSpec(ENDOSCOPE_PLANT, f'{_NODES_PACKAGE}.endoscope_plant', 'EndoscopePlantNode', 0.0,
-             frozenset({RunParameter.SCENARIO, RunParameter.DURATION, RunParameter.LOOP}),
+             frozenset({RunParameter.SCENARIO, RunParameter.DURATION, RunParameter.LOOP,
+                        RunParameter.REFERENCE}),
              'the simulated endoscope (swap it for a robot driver)', tick_output=JOINT_STATES),
 )
 NODE_NAMES: tuple[str, ...] = tuple(spec.name for spec in NODES)

@@ -10,16 +10,28 @@ margin) are expected input: the planner reports them and the safety filter deals
 from __future__ import annotations
 
 from bisect import bisect_right
+from collections.abc import Sequence
 from dataclasses import dataclass
 import math
 
 import numpy as np
 
-from esd_ros.core.defaults import ZERO_VELOCITY
+from esd_ros.contract.modes import ReferenceMode
+from esd_ros.core.defaults import DEFAULT_ALPHA, ZERO_VELOCITY
 from esd_ros.core.scenario import Scenario, Tumor, Vector3
 
 DEFAULT_KP = 2.0  # 1/s, position feedback of the desired velocity
 PATH_TAIL_S = 2.0  # s, default run length beyond the end of the path
+# m: how far along the path a progress reference may run ahead of the tip. The time reference
+# leads a tracking tip by speed / kp (1 mm at 2 mm/s and the default kp): twice that leaves a
+# cut the filter does not slow as it is, and waits for one it does.
+DEFAULT_PROGRESS_LEAD_M = 2.0e-3
+# A progress run's default length: this many times the path time, plus the CBF's approach
+# time and the tail. Measured (scenarios 2-4, alpha 0.05 to 10): the tip reaches the path's end
+# at path time + approach time + 1.5 s at most; 1.5x leaves 5 s or more beyond that.
+PROGRESS_TIME_FACTOR = 1.5
+# m: a first marking point closer to (or inside) the margin counts as this far outside it
+APPROACH_FLOOR_M = 0.1e-3
 # A segment shorter than this (m) is a repeated point and is merged away.
 _GEOMETRY_EPSILON = 1e-12
 # +x projected on the circle plane shorter than this means the normal is along x: use +y.
@@ -145,6 +157,8 @@ class LoopWindow:
     tumor: str
     start_time: float  # s
     end_time: float    # s
+    start_arc: float = 0.0  # m along the path (where a progress run's loop starts)
+    end_arc: float = 0.0    # m along the path
 
 
 class ReferencePath:
@@ -170,7 +184,10 @@ class ReferencePath:
         # sampling is then a few float operations (the same ones numpy did elementwise).
         self._segments: list[tuple[Vector3, Vector3, float]] = []
         self._segment_starts: list[float] = []
+        # Per segment by arc length (the progress reference): start point, unit, length, s0.
+        self._arcs: list[tuple[Vector3, Vector3, float, float]] = []
         elapsed = 0.0
+        arc = 0.0
         for index, length in enumerate(lengths):
             if length <= _GEOMETRY_EPSILON:
                 continue
@@ -179,8 +196,12 @@ class ReferencePath:
             velocity = tuple((unit * self._speed).tolist())
             self._segments.append((start, velocity, elapsed))
             self._segment_starts.append(elapsed)
+            self._arcs.append((start, tuple(unit.tolist()), float(length), arc))
             elapsed += float(length) / self._speed
+            arc += float(length)
         self._total_time = elapsed
+        self._length = arc
+        self._arc_starts = [segment[3] for segment in self._arcs]
         self._end: Vector3 = tuple(points[-1].tolist())
 
     @property
@@ -197,6 +218,67 @@ class ReferencePath:
     def total_time(self) -> float:
         """:return: time to traverse the whole path (s)."""
         return self._total_time
+
+    @property
+    def length(self) -> float:
+        """:return: the path's arc length (m)."""
+        return self._length
+
+    def arc_at_waypoint(self, index: int) -> float:
+        """
+        Arc length from the start to a waypoint.
+
+        :param index: waypoint index.
+        :return: the arc length (m).
+        """
+        return self.time_at_waypoint(index) * self._speed
+
+    def point_at(self, arc: float) -> tuple[np.ndarray, np.ndarray]:
+        """
+        Locate a point by its arc length.
+
+        :param arc: arc length from the start (m), clipped to the path.
+        :return: (the point (m), the unit tangent there; zero at the end or on a point path).
+        """
+        point, tangent = self._point_at(arc)
+        return np.array(point), np.array(tangent)
+
+    def _point_at(self, arc: float) -> tuple[Vector3, Vector3]:
+        """Locate a point by its arc length, on floats (see :meth:`point_at`)."""
+        if not self._arcs or arc >= self._length:
+            return self._end, ZERO_VELOCITY
+        arc = max(arc, 0.0)
+        (x, y, z), unit, _, arc_start = self._arcs[bisect_right(self._arc_starts, arc) - 1]
+        along = arc - arc_start
+        ux, uy, uz = unit
+        return (x + ux * along, y + uy * along, z + uz * along), unit
+
+    def project(self, position: np.ndarray | Sequence[float], low: float, high: float) -> float:
+        """
+        Find the arc length of the path point nearest to a position, within an arc window.
+
+        :param position: the position (m).
+        :param low: the window's start (m of arc).
+        :param high: its end (m of arc), >= low.
+        :return: the nearest point's arc length in [low, high] (the first on a tie).
+        """
+        px, py, pz = (float(value) for value in position)
+        best_arc, best_distance = low, math.inf
+        first = max(0, bisect_right(self._arc_starts, low) - 1)
+        # On floats, as _sample: a few segments per tick, ~1 us each instead of ~10 in numpy.
+        for (sx, sy, sz), (ux, uy, uz), length, arc_start in self._arcs[first:]:
+            if arc_start > high:
+                break
+            lower, upper = max(low - arc_start, 0.0), min(high - arc_start, length)
+            if upper < lower:
+                continue
+            dx, dy, dz = px - sx, py - sy, pz - sz
+            along = min(max(dx * ux + dy * uy + dz * uz, lower), upper)
+            ex, ey, ez = dx - ux * along, dy - uy * along, dz - uz * along
+            distance = ex * ex + ey * ey + ez * ez   # squared: only compared
+            if distance < best_distance:
+                best_arc, best_distance = arc_start + along, distance
+        return best_arc
 
     def time_at_waypoint(self, index: int) -> float:
         """
@@ -236,6 +318,90 @@ class ReferencePath:
         return (x + vx * elapsed, y + vy * elapsed, z + vz * elapsed), velocity
 
 
+class ProgressReference:
+    """
+    A reference point that moves at the path speed but waits for a tip the filter slows.
+
+    Each tick the tip's progress is its nearest path point, searched from its last progress to
+    the reference (so a path that passes near itself is not jumped along); the reference then
+    advances by speed * dt, but never beyond ``lead`` of arc ahead of the tip's progress and
+    never backwards. Its velocity is the arc rate it moved at, along the path's tangent.
+    """
+
+    def __init__(self, path: ReferencePath, *, lead: float = DEFAULT_PROGRESS_LEAD_M) -> None:
+        """
+        Start at the path's start.
+
+        :param path: the reference path.
+        :param lead: the largest arc (m) the reference may run ahead of the tip, > 0.
+        """
+        if not math.isfinite(lead) or lead <= 0.0:
+            raise ValueError(f'progress lead must be finite and > 0, got {lead!r}')
+        self._path = path
+        self._lead = float(lead)
+        self.reference_arc = 0.0   # m along the path: where the reference is
+        self.tip_arc = 0.0         # m along the path: how far the tip has come
+        self._last_time: float | None = None
+        self._last: tuple[Vector3, Vector3] = (path._point_at(0.0)[0], ZERO_VELOCITY)
+
+    @property
+    def lead(self) -> float:
+        """:return: the largest lead of the reference over the tip (m of arc)."""
+        return self._lead
+
+    @property
+    def finished(self) -> bool:
+        """:return: whether the reference has reached the path's end."""
+        return self.reference_arc >= self._path.length
+
+    def sample(self, time: float, position: np.ndarray) -> tuple[Vector3, Vector3]:
+        """
+        Advance to a tick and sample the reference.
+
+        :param time: time since the start of the run (s); before 0 the path start is held.
+        :param position: the tip position x (m).
+        :return: (p_ref (m), p_ref' (m/s)) as float tuples; a repeated or earlier time returns
+            the last sample.
+        """
+        if time <= 0.0 or self._last_time is None:
+            self._last_time = max(time, 0.0)
+            return self._last
+        elapsed = time - self._last_time
+        if elapsed <= 0.0:
+            return self._last
+        path = self._path
+        self._last_time = time
+        window_end = min(path.length, self.reference_arc + self._lead)
+        self.tip_arc = max(self.tip_arc, path.project(position, self.tip_arc, window_end))
+        arc = min(path.length, self.reference_arc + path.speed * elapsed,
+                  self.tip_arc + self._lead)
+        arc = max(arc, self.reference_arc)
+        rate = (arc - self.reference_arc) / elapsed
+        self.reference_arc = arc
+        point, (tx, ty, tz) = path._point_at(arc)
+        self._last = (point, (tx * rate, ty * rate, tz * rate))
+        return self._last
+
+
+def tip_progress(path: ReferencePath, positions: np.ndarray, *,
+                 lead: float = DEFAULT_PROGRESS_LEAD_M) -> np.ndarray:
+    """
+    Follow a recorded tip along the path, as a progress reference does, without its reference.
+
+    :param path: the reference path.
+    :param positions: (N, 3) tip positions in time order (m).
+    :param lead: the reference's lead (m): each search reaches twice as far ahead, as far as
+        the reference's own could.
+    :return: (N,) the tip's progress (m of arc), non-decreasing.
+    """
+    progress = np.empty(len(positions))
+    arc = 0.0
+    for index, position in enumerate(np.asarray(positions, dtype=float).tolist()):
+        arc = max(arc, path.project(position, arc, min(path.length, arc + 2.0 * lead)))
+        progress[index] = arc
+    return progress
+
+
 def reference_waypoints(scenario: Scenario) -> np.ndarray:
     """
     Build the reference path of docs/design.md section 5.
@@ -270,6 +436,8 @@ def loop_windows(scenario: Scenario, path: ReferencePath) -> tuple[LoopWindow, .
                 tumor=tumor.name,
                 start_time=path.time_at_waypoint(first),
                 end_time=path.time_at_waypoint(last),
+                start_arc=path.arc_at_waypoint(first),
+                end_arc=path.arc_at_waypoint(last),
             )
         )
         index = last + 1
@@ -282,11 +450,42 @@ def run_duration(scenario: Scenario, path: ReferencePath) -> float:
 
     :param scenario: the scenario.
     :param path: its reference path.
-    :return: the scenario's duration, or the path time plus a 2 s tail by default (s).
+    :return: the scenario's duration, or by default the path time plus a 2 s tail (s), with a
+        progress reference PROGRESS_TIME_FACTOR times the path time plus the tail.
     """
     if scenario.duration is not None:
         return scenario.duration
+    if scenario.reference is ReferenceMode.PROGRESS:
+        return (PROGRESS_TIME_FACTOR * path.total_time + approach_time(scenario)
+                + PATH_TAIL_S)
     return path.total_time + PATH_TAIL_S
+
+
+def approach_time(scenario: Scenario) -> float:
+    """
+    Estimate how long the CBF lets the tip take to close in on each loop it cuts.
+
+    ``h' >= -alpha h`` lets h fall no faster than exponentially: from h0 to h1 takes at least
+    ``ln(h0 / h1) / alpha``. Each removed tumor is approached from where the path comes from
+    (the start, or the previous loop's end) to its first marking point; a point inside the
+    margin counts as APPROACH_FLOOR_M outside it (the tip then slides along the margin).
+
+    :param scenario: the scenario (its alpha, else the default).
+    :return: the sum over the removed tumors (s).
+    """
+    alpha = scenario.alpha if scenario.alpha is not None else DEFAULT_ALPHA
+    total = 0.0
+    origin = np.asarray(scenario.start, dtype=float)
+    for tumor in scenario.removed_tumors:
+        positions, _ = tumor_marking_positions(tumor)
+        center = np.asarray(tumor.center, dtype=float)
+        start_h = float(np.linalg.norm(origin - center)) - tumor.margin
+        first_h = float(np.linalg.norm(np.asarray(positions[0]) - center)) - tumor.margin
+        low = max(first_h, APPROACH_FLOOR_M)
+        if start_h > low:
+            total += math.log(start_h / low) / alpha
+        origin = np.asarray(positions[0], dtype=float)  # each loop ends where it began
+    return total
 
 
 class CutPlanner:
@@ -353,6 +552,24 @@ class CutPlanner:
         :return: (p_ref (m), p_ref' (m/s), xd' (m/s)).
         """
         reference, reference_velocity = self._path._sample(time)
+        return self.desired_at(reference, reference_velocity, position)
+
+    @property
+    def reference_mode(self) -> ReferenceMode:
+        """:return: how the reference moves (the scenario's)."""
+        return self._scenario.reference
+
+    def desired_at(
+        self, reference: Vector3, reference_velocity: Vector3, position: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """
+        Desired tip velocity ``xd' = p_ref' + kp (p_ref - x)`` at a reference sample.
+
+        :param reference: p_ref (m).
+        :param reference_velocity: p_ref' (m/s).
+        :param position: current tip position x (m).
+        :return: (p_ref (m), p_ref' (m/s), xd' (m/s)).
+        """
         if type(position) is np.ndarray and position.dtype is _FLOAT64 and position.shape == (3,):
             # The same elementwise operations as below, on floats.
             kp = self._kp

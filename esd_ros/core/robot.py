@@ -9,7 +9,10 @@ The robot has one prismatic and two revolute joints, ``q = (d1, theta2, theta3)`
   the rotated y axis;
 * ``link3`` runs ``lend`` along its own z axis to the tip (``tip_link`` in the URDF).
 
-Tip position (exactly the paper's kinematics)::
+Tip position. The paper gives the joint types and their order (one translational, then two
+rotational), ``l1``, ``l2``, ``lend`` and the outer diameter; it names the forward kinematics
+``x = Psi(q)`` (its eq. 25) without writing it out. The joint axes above and this closed form
+are ours (docs/fidelity.md)::
 
     r(theta3) = l2 + lend * cos(theta3)
     x = lend * sin(theta3)
@@ -41,7 +44,8 @@ ArrayLike3 = np.ndarray | Sequence[float]
 
 NUM_JOINTS = 3
 
-# Default geometry (m) and material (kg/m^3) of the paper's endoscope.
+# Default geometry (m) and material (kg/m^3). The lengths and the outer diameter are the
+# paper's; the inner diameter and the steel are ours (docs/fidelity.md).
 DEFAULT_L1 = 0.003
 DEFAULT_L2 = 0.010
 DEFAULT_LEND = 0.017
@@ -232,13 +236,15 @@ class RobotParameters:
     Geometry, inertia, gravity and limits of the endoscopic robot.
 
     **Links.** By default every link is a uniform stainless-steel tube (outer diameter 3.7 mm,
-    2.8 mm working channel, 7850 kg/m^3) of the link's length, see :func:`tube_links`:
+    the paper's; 2.8 mm working channel and 7850 kg/m^3, ours) of the link's length, see
+    :func:`tube_links`:
     link1 1.0820e-4 kg, link2 3.6067e-4 kg, link3 6.1315e-4 kg (total 1.0820e-3 kg). The
     plain constructor uses the tubes of the *default* geometry; to change ``l1``, ``l2``,
     ``lend``, the diameters or the density use :meth:`from_geometry` (or pass ``links``
     explicitly) -- a changed geometry with the default tubes is rejected as inconsistent.
 
-    **Gravity defaults to zero on purpose.** The paper's model-free velocity controller
+    **Gravity defaults to zero on purpose** (the paper's simulated dynamics include a gravity
+    term, ``G(q)`` in its eq. 26; docs/fidelity.md). The paper's model-free velocity controller
     ``u = -kd J^+ (x' - xs')`` has no gravity compensation, and on these sub-gram links gravity
     (about 1.1e-2 N on ``d1``, 1.3e-4 N m on ``theta2``) would be as large as or larger than
     the damping force of any gain that is stable at 1 kHz (bending joints: kd < ~5e-5 N m s,

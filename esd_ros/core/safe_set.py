@@ -1,9 +1,12 @@
 """
-The safe set (paper eq. 23): an ordered set of barriers and which of them are enforced.
+The safe set (paper eqs. 20-21): an ordered set of barriers and which of them are enforced.
 
 Each barrier is a :class:`esd_ros.core.barriers.Barrier` (geometry, keep out / keep in, latch
-rule); see :mod:`esd_ros.core.barriers` for the ones there are. The order of the barriers is the
-row order of every array this module returns and of the constraint rows of the safety filter.
+rule); see :mod:`esd_ros.core.barriers` for the ones there are. A tumor margin is the paper's
+barrier of eq. 22, ``h = ||x - P_n|| - r_n``; the depth shell its keep-in ``h = R - ||x - P_n||``
+(unnumbered, in its Results). The QP these barriers constrain is eq. 23
+(:mod:`esd_ros.core.cbf_filter`). The order of the barriers is the row order of every array this
+module returns and of the constraint rows of the safety filter.
 
 ``h >= 0`` is safe. A barrier with :attr:`~esd_ros.core.barriers.LatchRule.FROM_FIRST_INSIDE`
 (the depth shell) is only enforced from the first sample with ``h >= 0``, then stays enforced

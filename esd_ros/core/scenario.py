@@ -57,6 +57,7 @@ from pydantic_core import ErrorDetails, PydanticCustomError
 import yaml
 
 from esd_ros.contract.errors import EsdError
+from esd_ros.contract.modes import ReferenceMode
 from esd_ros.contract.units import MM_PER_M
 from esd_ros.core.bounds import (
     ALPHA_LOOP_FRACTION,
@@ -212,6 +213,7 @@ class Scenario:
     alpha: float | None = None
     depth: DepthShell | None = None
     source: str = '<memory>'
+    reference: ReferenceMode = ReferenceMode.TIME
 
     @property
     def removed_tumors(self) -> tuple[Tumor, ...]:
@@ -232,13 +234,15 @@ class Scenario:
         raise KeyError(f'scenario {self.name!r} has no tumor named {name!r}')
 
     def with_overrides(
-        self, *, alpha: float | None = None, duration: float | None = None
+        self, *, alpha: float | None = None, duration: float | None = None,
+        reference: ReferenceMode | None = None,
     ) -> Scenario:
         """
         Apply command-line overrides, validated like the file's own fields.
 
         :param alpha: CBF gain (1/s) replacing the file's, or None to keep it.
         :param duration: run length (s) replacing the file's, or None to keep it.
+        :param reference: how the reference moves, replacing the file's, or None to keep it.
         :return: the effective scenario.
         """
         data = self.to_dict()
@@ -246,6 +250,8 @@ class Scenario:
             data['alpha'] = alpha
         if duration is not None:
             data['duration'] = duration
+        if reference is not None:
+            data['reference'] = reference.value
         return scenario_from_dict(data, source=f'{self.source} (with command-line overrides)')
 
     def to_dict(self) -> dict[str, Any]:
@@ -259,6 +265,9 @@ class Scenario:
             data['duration'] = self.duration
         if self.alpha is not None:
             data['alpha'] = self.alpha
+        # Only when not the default: the paper's scenarios record the same /scenario as before.
+        if self.reference is not ReferenceMode.TIME:
+            data['reference'] = self.reference.value
         data['tumors'] = [_tumor_to_dict(tumor) for tumor in self.tumors]
         if self.depth is not None:
             data['depth'] = {'tumor': self.depth.tumor, 'radius': self.depth.radius}
@@ -709,6 +718,12 @@ class ScenarioFile(_FileModel):
         'velocity-loop rate at the control rate (esd_ros.core.bounds.alpha_limit)',
         json_schema_extra=_unit('1/s'),
     )
+    reference: ReferenceMode = Field(
+        default=ReferenceMode.TIME,
+        description="how the reference point moves: 'time', at the path speed whatever the tip "
+        "does (the default); 'progress', at the path speed but never more than a bounded lead "
+        'ahead of the tip along the path (a slowed tip is waited for)',
+    )
     tumors: list[TumorFile] = Field(
         min_length=1, max_length=MAX_TUMORS,
         description='one or more, margins apart (each is a row of the filter QP)',
@@ -1048,6 +1063,7 @@ def scenario_from_dict(data: Any, *, source: str = '<memory>',
         speed=float(model.speed),
         duration=None if model.duration is None else float(model.duration),
         alpha=None if model.alpha is None else float(model.alpha),
+        reference=model.reference,
         tumors=tuple(_tumor(tumor) for tumor in model.tumors),
         depth=None if model.depth is None else DepthShell(tumor=model.depth.tumor,
                                                           radius=float(model.depth.radius)),

@@ -20,12 +20,13 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from esd_ros.contract.modes import ReferenceMode
 from esd_ros.core.cbf_filter import DEFAULT_SOLVER, CbfSafetyFilter, FilterResult
 from esd_ros.core.controller import VelocityController
 from esd_ros.core.defaults import DEFAULT_CHECK_TOLERANCE, DEFAULT_VELOCITY_SCALE
 from esd_ros.core.disturbance import Disturbance, DisturbanceSpec
 from esd_ros.core.limits import JointLimitedRobot, guard_effort
-from esd_ros.core.planner import DEFAULT_KP, CutPlanner
+from esd_ros.core.planner import DEFAULT_KP, CutPlanner, ProgressReference
 from esd_ros.core.plant import EndoscopePlant, PlantState
 from esd_ros.core.qp_backends import SolverId, SolverKind
 from esd_ros.core.robot import ArrayLike3, EndoscopeRobot
@@ -46,11 +47,17 @@ class PlannerStage:
         :param scenario: the validated (effective) scenario.
         :param kp: position feedback gain (1/s), >= 0.
         """
-        self._set_planner(CutPlanner(scenario, kp=kp))
+        planner = CutPlanner(scenario, kp=kp)
+        # A progress reference keeps state from tick to tick (how far the tip has come).
+        self.progress: ProgressReference | None = (
+            ProgressReference(planner.path)
+            if scenario.reference is ReferenceMode.PROGRESS else None)
+        self._set_planner(planner)
 
     def _set_planner(self, planner: CutPlanner) -> None:
         self.planner = planner
         self._desired_velocity = planner.desired_velocity
+        self._desired_at = planner.desired_at
 
     @property
     def kp(self) -> float:
@@ -79,7 +86,11 @@ class PlannerStage:
         :param position: the tip position x (m), (3,).
         :return: (p_ref (m), xd' (m/s)).
         """
-        reference, _, desired = self._desired_velocity(elapsed_s, position)
+        if self.progress is None:
+            reference, _, desired = self._desired_velocity(elapsed_s, position)
+        else:
+            point, velocity = self.progress.sample(elapsed_s, position)
+            reference, _, desired = self._desired_at(point, velocity, position)
         return reference, desired
 
 

@@ -52,7 +52,7 @@ from typing import TYPE_CHECKING, Any, TextIO
 import numpy as np
 
 from esd_ros.contract.errors import EsdError
-from esd_ros.contract.modes import RunMode
+from esd_ros.contract.modes import ReferenceMode, RunMode
 from esd_ros.contract.registry import (
     LOOP_CHAIN,
     NODE_NAMES,
@@ -97,6 +97,7 @@ if TYPE_CHECKING:  # rclpy is imported where a probe is made, not with this modu
 START_ORDER = NODE_NAMES   # the node registry's order
 SCENARIO_NODES = tuple(spec.name for spec in NODES if spec.takes(RunParameter.SCENARIO))
 ALPHA_NODES = tuple(spec.name for spec in NODES if spec.takes(RunParameter.ALPHA))
+REFERENCE_NODES = tuple(spec.name for spec in NODES if spec.takes(RunParameter.REFERENCE))
 PROBE_NODE_NAME = 'esd_launch_probe'
 
 POLL_S = 0.05                    # s, how often the launcher looks at the graph and the children
@@ -309,6 +310,7 @@ class LaunchOptions:
     mode: RunMode = RunMode.REALTIME
     duration: float | None = None      # s; None: the scenario's run duration
     alpha: float | None = None         # 1/s; None: the scenario's
+    reference: ReferenceMode | None = None  # None: the scenario's
     rate_hz: float = 1000.0            # plant rate
     params_file: Path | None = None    # default: the bundled config/params.yaml
     log_dir: Path | None = None        # default: <bag>-logs beside the bag
@@ -451,6 +453,8 @@ def node_parameters(name: str, options: LaunchOptions) -> dict[str, Any]:
         parameters['scenario'] = options.scenario
     if name in ALPHA_NODES and options.alpha is not None:
         parameters['alpha'] = float(options.alpha)
+    if name in REFERENCE_NODES and options.reference is not None:
+        parameters['reference'] = options.reference.value
     if name == PLANNER and options.duration is not None:
         parameters['duration'] = float(options.duration)
     if name != RECORDER:
@@ -1565,7 +1569,8 @@ class Launcher:
 
         duration = self.options.duration
         if duration is None:
-            duration = CutPlanner(load_scenario(self.options.scenario)).duration
+            duration = CutPlanner(load_scenario(self.options.scenario).with_overrides(
+                alpha=self.options.alpha, reference=self.options.reference)).duration
         end = run_start + duration
         while (now := time.monotonic()) < end:
             self._inject_due(now)

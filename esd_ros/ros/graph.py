@@ -35,7 +35,7 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.time_source import TimeSource
 
 from esd_ros.contract.errors import EsdError
-from esd_ros.contract.modes import RunMode
+from esd_ros.contract.modes import ReferenceMode, RunMode
 from esd_ros.contract.registry import (
     LOOP_CHAIN,
     NODES,
@@ -103,6 +103,7 @@ class GraphOptions:
     rate_hz: float = 1000.0            # plant rate; the other nodes' default rate too
     duration: float | None = None      # s; None: the scenario's run duration
     alpha: float | None = None         # 1/s; None: the scenario's
+    reference: ReferenceMode | None = None  # None: the scenario's
     node_parameters: dict[str, dict[str, Any]] = field(default_factory=dict)
     log_level: str = 'warn'            # rcutils severity for the nodes' loggers
     connect_timeout_s: float = DEFAULT_CONNECT_TIMEOUT_S
@@ -284,6 +285,8 @@ def run_parameters(spec: NodeSpec, options: GraphOptions,
         parameters['scenario'] = options.scenario
     if spec.takes(RunParameter.ALPHA) and options.alpha is not None:
         parameters['alpha'] = float(options.alpha)
+    if spec.takes(RunParameter.REFERENCE) and options.reference is not None:
+        parameters['reference'] = options.reference.value
     if spec.takes(RunParameter.DURATION):
         # The plant runs the run length (realtime: it must have one); the others only record
         # an override of it.
@@ -358,7 +361,8 @@ class InProcessGraph:
             from esd_ros.core.planner import CutPlanner
             from esd_ros.core.scenario import load_scenario
 
-            plant_duration_s = CutPlanner(load_scenario(options.scenario)).duration
+            plant_duration_s = CutPlanner(load_scenario(options.scenario).with_overrides(
+                alpha=options.alpha, reference=options.reference)).duration
         # The recorder first, so it is there before anything is published (the planner's
         # latched topics are, while it is built); then the others plant first, the reverse of
         # the registry's start order. A writer hands a message to its readers here in the order

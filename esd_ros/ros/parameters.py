@@ -24,7 +24,7 @@ from rcl_interfaces.msg import (
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-from esd_ros.contract.modes import RunMode
+from esd_ros.contract.modes import ReferenceMode, RunMode
 from esd_ros.contract.units import NS_PER_S
 from esd_ros.core.bounds import (
     MAX_DIAGNOSTICS_PERIOD_S,
@@ -164,6 +164,22 @@ def declare(
                 IntegerRange(from_value=int(low), to_value=int(high), step=1)
             ]
     return node.declare_parameter(name, default, descriptor).value
+
+
+def reference_choice(value: Any) -> str | None:
+    """
+    Validate a ``reference`` parameter: a reference mode name, or '' for the scenario's.
+
+    :param value: the parameter's value.
+    :return: None when valid, else what is wrong.
+    """
+    if value == '':
+        return None
+    try:
+        ReferenceMode.parse(value)
+    except ValueError as err:
+        return f"{err} (or '' for the scenario's)"
+    return None
 
 
 def in_range(low: float, high: float) -> Validator:

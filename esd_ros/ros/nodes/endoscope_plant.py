@@ -45,7 +45,7 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, UInt64
 
-from esd_ros.contract.modes import RunMode
+from esd_ros.contract.modes import ReferenceMode, RunMode
 from esd_ros.contract.registry import (
     ANY_NODE,
     NODE_NAMES,
@@ -96,6 +96,7 @@ from esd_ros.ros.parameters import (
     declare,
     declare_loop_settings,
     in_range,
+    reference_choice,
 )
 from esd_ros.ros.qos import subscription_qos, topic_qos
 from esd_ros.ros.timing import PLANT_PHASE, FixedRateTimer
@@ -172,7 +173,14 @@ class EndoscopePlantNode(Node):
             'Bouc-Wen hysteresis, command delay; empty = the nominal plant', read_only=True,
         )
         self.disturbance = parse_disturbance(disturbance_spec)
-        scenario = load_scenario(scenario_name)
+        guard.validate('reference', reference_choice)
+        reference = declare(
+            self, 'reference', '',
+            "How the planner's reference moves ('time' or 'progress'; '' keeps the "
+            "scenario's): a progress run's default length is longer", read_only=True,
+        )
+        scenario = load_scenario(scenario_name).with_overrides(
+            reference=ReferenceMode(reference) if reference else None)
         self.period_ns = self.settings.period_ns
         if duration > 0.0:
             self.final_tick: int | None = tick_count(duration, self.period_ns)

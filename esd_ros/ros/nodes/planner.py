@@ -26,7 +26,7 @@ from rclpy.parameter import Parameter
 from std_msgs.msg import String
 from visualization_msgs.msg import MarkerArray
 
-from esd_ros.contract.modes import RunMode
+from esd_ros.contract.modes import ReferenceMode, RunMode
 from esd_ros.contract.topics import (
     BASE_FRAME,
     DESIRED_TWIST,
@@ -62,6 +62,7 @@ from esd_ros.ros.parameters import (
     declare,
     declare_loop_settings,
     in_range,
+    reference_choice,
 )
 from esd_ros.ros.qos import subscription_qos
 from esd_ros.ros.timing import PLANNER_PHASE, FixedRateTimer, realtime_timer
@@ -119,8 +120,16 @@ class PlannerNode(Node):
             'Tip trail length on /markers (older points are dropped)', low=2, high=100000,
             read_only=True,
         )
+        guard.validate('reference', reference_choice)
+        reference = declare(
+            self, 'reference', '',
+            "How the reference moves: 'time' (at the path speed, the default) or 'progress' "
+            "(never more than a bounded lead ahead of the tip); '' keeps the scenario's",
+            read_only=True,
+        )
         self.scenario = loaded.with_overrides(
-            alpha=alpha, duration=duration if duration > 0.0 else None
+            alpha=alpha, duration=duration if duration > 0.0 else None,
+            reference=ReferenceMode(reference) if reference else None,
         )
         self.stage = PlannerStage(self.scenario, kp=kp)
         guard.apply('kp', self.stage.set_kp)
