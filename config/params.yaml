@@ -29,6 +29,7 @@
     velocity_scale: 0.001       # m/s, unit the QP is solved in (OSQP tolerances relative to it)
     check_tolerance: 1.0e-9     # m/s, largest constraint violation accepted from the solver
     solver: exact               # exact (active set, OSQP fallback), osqp or quadprog
+    constraints: all            # QP rows: all enforced barriers, or the closest only
     issf_epsilon: 0.0           # s/m, robust ISSf term |grad h|^2/epsilon (0 = off)
     disturbance_margin: 0.0     # m/s, bounded-disturbance margin |grad h| * delta (0 = off)
     mode: realtime

@@ -13,6 +13,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from esd_ros.contract.modes import ConstraintRule
 from esd_ros.contract.registry import (
     ANY_NODE,
     NODE_NAMES,
@@ -55,7 +56,8 @@ from esd_ros.core.timebase import period_ns, seconds, tick_count
 CONFIGS = {  # scenario 4 has the depth shell
     'default': SimConfig(duration=1.5),
     'tuned': SimConfig(duration=1.0, alpha=0.8, kp=3.0, kd=(0.1, 3e-5, 1e-5),
-                       solver=SolverKind.OSQP, issf_epsilon=50.0, disturbance_margin=1e-4),
+                       solver=SolverKind.OSQP, issf_epsilon=50.0, disturbance_margin=1e-4,
+                       constraints=ConstraintRule.CLOSEST),
     'disturbed': SimConfig(duration=1.0, rate_hz=500.0,
                            disturbance=parse_disturbance('noise=1e-6,1e-5;seed=2')),
 }
@@ -86,7 +88,12 @@ def _primitive_loop(scenario, config: SimConfig) -> tuple[np.ndarray, np.ndarray
         state = plant.state
         _, _, desired = planner.desired_velocity(seconds(state.time_ns), state.tip_position)
         values, gradients = safe_set.evaluate(state.tip_position)
-        result = cbf.filter(desired, values, gradients, activation.update(values))
+        active = activation.update(values)
+        if config.constraints is ConstraintRule.CLOSEST and active.any():
+            # the enforced barrier of smallest h only
+            nearest = np.flatnonzero(active)[np.argmin(values[active])]
+            active = np.arange(len(values)) == nearest
+        result = cbf.filter(desired, values, gradients, active)
         effort, _ = guard_effort(
             state.joint_positions, state.joint_velocities,
             controller.effort(state.joint_positions, state.joint_velocities,

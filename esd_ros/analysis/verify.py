@@ -222,6 +222,8 @@ PLANT_TICK_TOPICS = (EE_POSE, EE_TWIST, JOINT_STATES, CLOCK)
 STATUS_NAME_PREFIX = 'esd_ros/'   # a node's DiagnosticStatus name: the prefix and its name
 PLANT_STATUS_NAME = STATUS_NAME_PREFIX + ENDOSCOPE_PLANT
 CONTROLLER_STATUS_NAME = STATUS_NAME_PREFIX + VELOCITY_CONTROLLER
+FILTER_STATUS_NAME = STATUS_NAME_PREFIX + SAFETY_FILTER
+FILTER_RULE_KEY = 'constraints'    # the safety filter's QP rows rule, in its /diagnostics
 GAINS_KEY = 'kd'               # the velocity controller's gains, in /diagnostics and a parameter
 MODE_KEY = 'mode'
 INPUT_TIMEOUT_KEY = 'input_timeout_s'
@@ -577,6 +579,7 @@ class RecordingFacts:
     # (/parameter_events), in order: Theorem 3's model constants are for these gains.
     controller_gains: tuple[Gains, ...] = ()
     controller_gains_source: str = ''      # the topics they were read from
+    filter_rule: str | None = None          # the safety filter's constraints rule, if reported
 
     def input_timeout_ns(self, node: str) -> int:
         """
@@ -1331,10 +1334,13 @@ def verify_trajectory(
             first_time = float(times[mask][0])
         command = commands[column]
         if command is not None and command.violations:
+            closest_only = ('' if facts.filter_rule != 'closest' else
+                            ' (the filter ran with constraints: closest, which promises it only '
+                            'for the enforced barrier of smallest h)')
             warnings.append(
                 f"{barrier.label}: the safe velocity breaks grad h . xs' >= -alpha h on "
                 f'{command.violations} samples (worst {command.worst_residual:.3g} m/s at '
-                f't = {command.worst_time:.3f} s)'
+                f't = {command.worst_time:.3f} s){closest_only}'
             )
         violations = int((column_values < -tolerance).sum())
         if violations and min_value is not None:
@@ -1736,6 +1742,7 @@ def verify_bag(
         input_timeouts=diagnostics.input_timeouts,
         controller_gains=gains,
         controller_gains_source=gains_source,
+        filter_rule=diagnostics.filter_rule,
     )
     integrity = contents.integrity
     common.extend(_finding(Verdict.UNVERIFIABLE, f'integrity: {problem}')
@@ -1887,6 +1894,7 @@ class _DiagnosticsFacts:
     input_timeouts: dict[str, float] = field(default_factory=dict)
     sent: SentCounts = field(default_factory=SentCounts)
     gains: tuple[Gains, ...] = ()     # the velocity controller's kd reports, distinct, in order
+    filter_rule: str | None = None    # the safety filter's constraints rule ('all' / 'closest')
 
 
 def _number(text: str | None) -> float | None:
@@ -1910,6 +1918,7 @@ def _recorded_diagnostics(contents: BagContents) -> _DiagnosticsFacts:
     timeouts: dict[str, float] = {}
     final_sent: dict[str, dict[str, int]] = {}    # node -> its final report's sent counts
     gains: list[Gains] = []
+    filter_rule: str | None = None
     reporting: set[str] = set()                   # nodes whose reports carry sent counts
     for data in records.data:
         try:
@@ -1932,6 +1941,8 @@ def _recorded_diagnostics(contents: BagContents) -> _DiagnosticsFacts:
                 reporting.add(status.name)
                 if values.get(DIAGNOSTICS_FINAL_KEY) == str(True):
                     final_sent[status.name] = sent
+            if status.name == FILTER_STATUS_NAME and FILTER_RULE_KEY in values:
+                filter_rule = filter_rule or values[FILTER_RULE_KEY]
             if status.name == CONTROLLER_STATUS_NAME and GAINS_KEY in values:
                 reported = parse_gains(values[GAINS_KEY])
                 if reported is not None and reported not in gains:
@@ -1952,7 +1963,7 @@ def _recorded_diagnostics(contents: BagContents) -> _DiagnosticsFacts:
     sent_counts = SentCounts(totals, tuple(sorted(reporting - set(final_sent))))
     return _DiagnosticsFacts(disturbance, bound, rate if rate and rate > 0 else None,
                              until_stopped, dropped, faults, mode, timeouts, sent_counts,
-                             tuple(gains))
+                             tuple(gains), filter_rule)
 
 
 def _controller_gains(reported: Sequence[Gains],

@@ -356,6 +356,17 @@ def print_verdict(report: Any, bag: Path, *, interrupted: bool, stopped: str) ->
     return report.exit_code
 
 
+def filter_rule_parameters(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
+    """
+    Turn ``--constraints`` into the safety filter's parameter (none when not given).
+
+    :param args: parsed `esd sim` / `esd launch` arguments.
+    :return: node name -> parameter overrides.
+    """
+    rule = getattr(args, 'constraints', None)
+    return {} if rule is None else {'safety_filter': {'constraints': rule}}
+
+
 def add_run_arguments(parser: argparse.ArgumentParser, *, default_mode: str) -> None:
     """
     Add the arguments `esd sim` and `esd launch` share.
@@ -375,6 +386,10 @@ def add_run_arguments(parser: argparse.ArgumentParser, *, default_mode: str) -> 
     parser.add_argument('--alpha', type=number, default=None,
                         help="CBF gain in 1/s (default: the scenario's; at most "
                         'esd_ros.core.bounds.alpha_limit at the rate)')
+    parser.add_argument('--constraints', choices=['all', 'closest'], default=None,
+                        help="the safety filter's QP rows: every enforced barrier (all, the "
+                        "default) or only the one of smallest h (closest, the paper's scenario 4 "
+                        'text: the others are then not promised)')
     parser.add_argument('--reference', choices=['time', 'progress'], default=None,
                         help="how the reference moves (default: the scenario's, else time): "
                         'time, at the path speed (the default); progress, never more than '

@@ -17,6 +17,7 @@ from esd_ros.commands.common import (
     check_run_input,
     discard_unrun_bag,
     error,
+    filter_rule_parameters,
     namespace_argument,
     one_line,
     positive_float,
@@ -186,6 +187,7 @@ def command_launch(args: argparse.Namespace) -> int:
         liveness_timeout_s=args.liveness_timeout,
         faults=tuple(faults),
         namespace=args.namespace,
+        node_parameters=filter_rule_parameters(args),
     )
     print(f'{effective.name}: launching 5 node processes ({mode.value}); '
           f'logs in {options.logs}; liveness timeout {options.liveness_timeout:g} s', flush=True)

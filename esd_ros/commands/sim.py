@@ -12,6 +12,7 @@ from esd_ros.commands.common import (
     check_run_input,
     discard_unrun_bag,
     error,
+    filter_rule_parameters,
     one_line,
     print_verdict,
 )
@@ -47,8 +48,9 @@ def command_sim(args: argparse.Namespace) -> int:
         alpha=args.alpha,
         reference=checked.reference,
         log_level='info' if args.verbose else 'warn',
-        node_parameters={'endoscope_plant': {'disturbance': disturbance.to_spec()}}
-        if not disturbance.is_zero else {},
+        node_parameters=filter_rule_parameters(args) | (
+            {'endoscope_plant': {'disturbance': disturbance.to_spec()}}
+            if not disturbance.is_zero else {}),
     )
     try:
         graph = InProcessGraph(options)

@@ -23,6 +23,24 @@ class RunMode(enum.Enum):
         return parse_choice(cls, text, 'mode')
 
 
+class ConstraintRule(enum.Enum):
+    """Which enforced barriers the safety filter's QP keeps each tick."""
+
+    ALL = 'all'          # every enforced barrier is a row (the default)
+    CLOSEST = 'closest'  # only the enforced barrier of smallest h (the paper's scenario 4 text)
+
+    @classmethod
+    def parse(cls, text: str) -> ConstraintRule:
+        """
+        Parse a constraint rule name.
+
+        :param text: 'all' or 'closest'.
+        :return: the rule.
+        :raises ValueError: naming the accepted values.
+        """
+        return parse_choice(cls, text, 'constraints')
+
+
 class ReferenceMode(enum.Enum):
     """How the planner's reference point moves along the path."""
 

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from esd_ros.contract.modes import ConstraintRule
 from esd_ros.contract.units import NS_PER_S
 from esd_ros.core.cbf_filter import DEFAULT_SOLVER, FilterStatus, SolverKind
 from esd_ros.core.controller import DEFAULT_KD
@@ -54,6 +55,7 @@ class SimConfig:
     solver: SolverKind = DEFAULT_SOLVER  # the safety_filter node's default too
     issf_epsilon: float | None = None  # s/m; None: no ISSf term (CbfSafetyFilter)
     disturbance_margin: float = 0.0  # m/s; 0: no robust margin (CbfSafetyFilter)
+    constraints: ConstraintRule = ConstraintRule.ALL  # the filter's rows: all, or the closest
 
 
 @dataclass(frozen=True)
@@ -110,6 +112,7 @@ def closed_loop(scenario: Scenario, config: SimConfig | None = None) -> ClosedLo
         solver=config.solver,
         issf_epsilon=config.issf_epsilon,
         disturbance_margin=config.disturbance_margin,
+        constraints=config.constraints,
     )
     plant = PlantStage.at_start(scenario, period_ns(config.rate_hz), config.disturbance, robot)
     control = ControlTick(PlannerStage(scenario, kp=config.kp), safety,

@@ -20,7 +20,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from esd_ros.contract.modes import ReferenceMode
+from esd_ros.contract.modes import ConstraintRule, ReferenceMode
 from esd_ros.core.cbf_filter import DEFAULT_SOLVER, CbfSafetyFilter, FilterResult
 from esd_ros.core.controller import VelocityController
 from esd_ros.core.defaults import DEFAULT_CHECK_TOLERANCE, DEFAULT_VELOCITY_SCALE
@@ -102,12 +102,14 @@ SafetyOutput = tuple[FilterResult, np.ndarray]
 class SafetyStage:
     """The safety filter's tick: tip position and desired velocity -> the closest safe one."""
 
-    def __init__(self, safe_set: SafeSet, cbf: CbfSafetyFilter) -> None:
+    def __init__(self, safe_set: SafeSet, cbf: CbfSafetyFilter, *,
+                 constraints: ConstraintRule = ConstraintRule.ALL) -> None:
         """
         Filter over a safe set.
 
         :param safe_set: the barriers.
         :param cbf: the QP, sized for ``safe_set``.
+        :param constraints: every enforced barrier, or only the closest (smallest h).
         :raises ValueError: when the filter's size is not the safe set's.
         """
         if cbf.num_constraints != safe_set.size:
@@ -119,6 +121,21 @@ class SafetyStage:
         self._evaluate = safe_set.evaluate
         self._latch = self.activation.update
         self._filter = cbf.filter
+        self.constraints = constraints
+
+    def _rows(self, values: np.ndarray) -> np.ndarray:
+        """
+        Choose the QP's rows: the latched activation, or its barrier of smallest h.
+
+        :param values: h_i(x) of every barrier (m,).
+        :return: the boolean mask of the rows to enforce.
+        """
+        enforced = self._latch(values)
+        if self.constraints is ConstraintRule.ALL or not enforced.any():
+            return enforced
+        closest = np.zeros_like(enforced)
+        closest[np.flatnonzero(enforced)[np.argmin(values[enforced])]] = True
+        return closest
 
     @classmethod
     def from_scenario(
@@ -131,6 +148,7 @@ class SafetyStage:
         solver: SolverKind | str = DEFAULT_SOLVER,
         issf_epsilon: float | None = None,
         disturbance_margin: float = 0.0,
+        constraints: ConstraintRule = ConstraintRule.ALL,
     ) -> SafetyStage:
         """
         Build the filter of a scenario's safe set (the parameters are CbfSafetyFilter's).
@@ -142,6 +160,7 @@ class SafetyStage:
         :param solver: the QP backend asked first.
         :param issf_epsilon: the ISSf term's epsilon (s/m), None: off.
         :param disturbance_margin: the bounded-disturbance margin (m/s), 0: off.
+        :param constraints: every enforced barrier, or only the closest (smallest h).
         :return: the stage.
         """
         safe_set = SafeSet.from_scenario(scenario)
@@ -154,7 +173,7 @@ class SafetyStage:
             issf_epsilon=issf_epsilon,
             disturbance_margin=disturbance_margin,
         )
-        return cls(safe_set, cbf)
+        return cls(safe_set, cbf, constraints=constraints)
 
     @property
     def alpha(self) -> float:
@@ -179,7 +198,7 @@ class SafetyStage:
         :return: the filter's result and the barrier values.
         """
         values, gradients = self._evaluate(position)
-        return self._filter(desired, values, gradients, self._latch(values)), values
+        return self._filter(desired, values, gradients, self._rows(values)), values
 
     def observe(self, position: np.ndarray) -> np.ndarray:
         """

@@ -27,7 +27,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray
 
-from esd_ros.contract.modes import RunMode
+from esd_ros.contract.modes import ConstraintRule, RunMode
 from esd_ros.contract.topics import (
     BARRIER,
     BASE_FRAME,
@@ -175,6 +175,11 @@ class SafetyFilterNode(Node):
             'Bounded-disturbance margin: every bound gains |grad h| * delta; 0 = off',
             unit='m/s', low=0.0, high=1.0, read_only=True,
         )
+        constraints = ConstraintRule.parse(declare(
+            self, 'constraints', ConstraintRule.ALL.value,
+            "QP rows: 'all' enforced barriers (the default), or only the 'closest' (smallest h; "
+            "the paper's text for scenario 4: the others are not promised)", read_only=True,
+        ))
         self.stage = SafetyStage.from_scenario(
             self.scenario,
             alpha=alpha,
@@ -183,6 +188,7 @@ class SafetyFilterNode(Node):
             solver=solver,
             issf_epsilon=issf_epsilon or None,
             disturbance_margin=disturbance_margin,
+            constraints=constraints,
         )
         self.safe_set = self.stage.safe_set
         self._fallbacks = 0
@@ -346,6 +352,7 @@ class SafetyFilterNode(Node):
             ),
             'alpha': self.stage.alpha,
             'solver': solver_name(self.stage.solver),
+            'constraints': self.stage.constraints.value,
             'solver_fallbacks': self._fallbacks,
             'last_solve_time_us': f'{self._last_solve_time_s * 1e6:.1f}',
             'rejected_inputs': self._rejections.total,
