@@ -1130,17 +1130,16 @@ def _coverage(
     )
 
 
-def progress_stall(planner: CutPlanner, times: np.ndarray, positions: np.ndarray) -> str:
+def progress_stall(planner: CutPlanner, times: np.ndarray, progress: np.ndarray) -> str:
     """
     Say why a progress run's tip did not get to the end of the path.
 
     :param planner: the run's planner (its path).
     :param times: (N,) sample times (s).
-    :param positions: (N, 3) tip positions (m).
+    :param progress: (N,) the tip's progress along the path (m, :func:`tip_progress`).
     :return: where its progress stopped, and whether it was still moving at the end.
     """
     path = planner.path
-    progress = tip_progress(path, positions)
     if not progress.size:
         return 'no tip sample'
     last = float(progress[-1])
@@ -1176,16 +1175,17 @@ def _task(positions: np.ndarray, cuts: Sequence[CutReport], *,
 
 def _cuts(
     scenario: Scenario, safe_set: SafeSet, planner: CutPlanner, times: np.ndarray,
-    positions: np.ndarray, signals: RunSignals,
+    positions: np.ndarray, signals: RunSignals, progress: np.ndarray | None,
 ) -> list[CutReport]:
+    """
+    Measure each loop's cut: its samples by time, or (progress run) by the tip's progress.
+
+    :param progress: the tip's progress along the path (m) of a progress run, else None.
+    """
     path_points, path_source = planner.path.waypoints, 'scenario'
     if signals.reference_path is not None and len(signals.reference_path):
         path_points, path_source = signals.reference_path, REFERENCE_PATH
     by_label = {barrier.label: barrier for barrier in safe_set.barriers}
-    # A progress reference reaches each loop when the tip does: the loop is where the tip's
-    # progress along the path is, not when the reference would be there on time.
-    progress = (tip_progress(planner.path, positions)
-                if scenario.reference is ReferenceMode.PROGRESS else None)
     cuts = []
     for window in planner.loop_windows:
         tumor = scenario.tumor(window.tumor)
@@ -1366,10 +1366,13 @@ def verify_trajectory(
                             f'none of the {all_ns.size} {EE_POSE} samples can be judged'))
 
     planner = CutPlanner(scenario)
-    cuts = _cuts(scenario, safe_set, planner, times, positions, signals)
-    # A progress run that did not cut around a tumor says where and why its tip stopped.
-    progress_note = (progress_stall(planner, times, positions)
-                     if scenario.reference is ReferenceMode.PROGRESS
+    # A progress reference reaches each loop when the tip does: its loops are judged by the
+    # tip's progress along the path, and a missed cut says where and why the tip stopped.
+    progress = (tip_progress(planner.path, positions)
+                if scenario.reference is ReferenceMode.PROGRESS else None)
+    cuts = _cuts(scenario, safe_set, planner, times, positions, signals, progress)
+    progress_note = (progress_stall(planner, times, progress)
+                     if progress is not None
                      and any(not cut.swept_degrees >= MIN_SWEPT_DEGREES for cut in cuts)
                      else None)
     task = _task(positions, cuts, progress_note=progress_note)
